@@ -1,0 +1,406 @@
+"""The emulated fleet: vehicles, links, the shared scaled clock and the background loops.
+
+``async with EmulatedFleet(config) as fleet`` binds the UDP sockets and starts two named
+tasks in a TaskGroup owned by the fleet:
+
+* ``mav_sim[fleet].telemetry_loop`` sends every vehicle's streams from one heap of due
+  times (wall clock, random phase per vehicle and message, drift-free ``due += period``);
+* ``mav_sim[fleet].physics_loop`` advances flying vehicles at 10 Hz wall and runs the wall
+  clock timers (GCS failsafe, auto-disarm, silence after a crash).
+
+Physics is exact between calls (see ``_vehicle``), so telemetry and commands always see
+the state at the current sim time whatever the speedup.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mav_sim._config import EmulatorConfig
+from mav_sim._link import Link, Tlog, mavlink2, signing_timestamp
+from mav_sim._profiles import PROFILES
+from mav_sim._vehicle import (
+    MSG_AUTOPILOT_VERSION,
+    MSG_BATTERY_STATUS,
+    MSG_HEARTBEAT,
+    EmulatedVehicle,
+    VehicleState,
+)
+
+__all__ = ["EmulatedFleet", "Endpoint"]
+
+_TICK_S = 0.002  # telemetry due within this much of now goes out in the same wake-up
+_PHYSICS_PERIOD_S = 0.1
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Endpoint:
+    """What a client connects to for some vehicles.
+
+    ``pymavlink_url`` and ``mavsdk_url`` listen on the port the vehicles send to.
+    """
+
+    port: int
+    sysids: tuple[int, ...]
+    pymavlink_url: str
+    mavsdk_url: str
+
+
+class _Clock:
+    """Sim time = speedup x wall time since start (monotonic)."""
+
+    __slots__ = ("speedup", "t0")
+
+    def __init__(self, speedup: float) -> None:
+        self.speedup = speedup
+        self.t0 = time.monotonic()
+
+    def wall_s(self) -> float:
+        return time.monotonic()
+
+    def sim_s(self) -> float:
+        return (time.monotonic() - self.t0) * self.speedup
+
+
+class EmulatedFleet:
+    """Many emulated multicopters in one asyncio process (an async context manager).
+
+    Attributes
+    ----------
+    vehicles : list of EmulatedVehicle
+        Ground truth (``vehicles[i].state()`` for a snapshot). Tests and the simulation
+        may read it; controllers must talk MAVLink.
+    endpoints : list of Endpoint
+        One per link (one per vehicle, or one shared).
+    """
+
+    def __init__(self, config: EmulatorConfig) -> None:
+        if not isinstance(config, EmulatorConfig):
+            raise TypeError(f"config must be an EmulatorConfig, got {config!r}")
+        self.config = config
+        self.vehicles: list[EmulatedVehicle] = []
+        self.links: list[Link] = []
+        self.endpoints: list[Endpoint] = []
+        self._clock = _Clock(config.speedup)
+        self._rng = np.random.default_rng(config.seed)
+        self._heap: list[tuple[float, int, int, int, int]] = []
+        self._seq = 0
+        self._gen: dict[tuple[int, int], int] = {}
+        self._period: dict[tuple[int, int], float] = {}
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._tlog: Tlog | None = None
+        self._link_of: list[Link] = []
+        self.messages_sent = 0
+
+    # ------------------------------------------------------------------ clock
+
+    def sim_time_s(self) -> float:
+        """Shared scaled clock: sim seconds since start (``speedup`` x wall clock)."""
+        return self._clock.sim_s()
+
+    def state(self, index: int) -> VehicleState:
+        """Ground-truth snapshot of vehicle ``index``."""
+        return self.vehicles[index].state()
+
+    @property
+    def rejected_unsigned(self) -> int:
+        """Frames dropped by signing checks, over all links."""
+        return sum(link.rejected_unsigned for link in self.links)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> EmulatedFleet:
+        c = self.config
+        loop = asyncio.get_running_loop()
+        if c.tlog_path is not None:
+            self._tlog = Tlog(c.tlog_path)
+        try:
+            await self._open_links(loop)
+        except BaseException:
+            self._close_links()
+            raise
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        self._tasks = [
+            self._tg.create_task(self._telemetry_loop(), name="mav_sim[fleet].telemetry_loop"),
+            self._tg.create_task(self._physics_loop(), name="mav_sim[fleet].physics_loop"),
+        ]
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        for task in self._tasks:
+            task.cancel()
+        exc_type = exc_info[0] if exc_info else None
+        # Hand a cancellation through (the group may have caused it); any other error of
+        # the body propagates by itself, unwrapped.
+        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
+        try:
+            if self._tg is not None:
+                await self._tg.__aexit__(*passed)  # type: ignore[arg-type]
+        finally:
+            self._tg = None
+            self._close_links()
+
+    def _close_links(self) -> None:
+        for link in self.links:
+            if link.transport is not None:
+                link.transport.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+    async def _open_links(self, loop: asyncio.AbstractEventLoop) -> None:
+        c = self.config
+        profile = PROFILES[c.autopilot]
+        sohs = (
+            list(c.soh)
+            if c.soh is not None
+            else list(self._rng.uniform(c.soh_range[0], c.soh_range[1], c.n_vehicles))
+        )
+        uids = self._rng.integers(1, 2**63 - 1, size=c.n_vehicles)
+        unix_start = time.time()
+        n_links = 1 if c.shared_port else c.n_vehicles
+        for j in range(n_links):
+            port = c.port if c.shared_port else c.base_port + j
+            assert port is not None
+            link = Link(
+                remote=(c.host, port),
+                on_message=self._on_message,
+                signing_key=c.signing_key,
+                tlog=self._tlog,
+            )
+            await loop.create_datagram_endpoint(lambda link=link: link, local_addr=(c.host, 0))
+            self.links.append(link)
+        for i in range(c.n_vehicles):
+            link = self.links[0 if c.shared_port else i]
+            sysid = c.sysid(i)
+            mav = mavlink2.MAVLink(link.tx(), srcSystem=sysid, srcComponent=1)
+            if c.signing_key is not None:
+                mav.signing.secret_key = c.signing_key
+                mav.signing.sign_outgoing = True
+                mav.signing.link_id = i % 256
+                mav.signing.timestamp = signing_timestamp()
+            v = EmulatedVehicle(
+                index=i,
+                sysid=sysid,
+                config=c,
+                profile=profile,
+                soh=float(sohs[i]),
+                mav=mav,
+                sim_time_s=self._clock.sim_s,
+                wall_time_s=self._clock.wall_s,
+                unix_start_s=unix_start,
+                uid=int(uids[i]),
+                on_rate_change=self._set_rate,
+            )
+            self.vehicles.append(v)
+            self._link_of.append(link)
+            link.vehicles[sysid] = v
+        now = self._clock.wall_s()
+        for v in self.vehicles:
+            for msg_id, rate in v.default_rates_hz.items():
+                if rate > 0:
+                    period = 1.0 / rate
+                    first = now + float(self._rng.uniform(0.0, period))
+                    if msg_id == MSG_HEARTBEAT:
+                        first = now + float(self._rng.uniform(0.0, min(period, 0.05)))
+                    self._schedule(v.index, msg_id, period, first)
+        for link in self.links:
+            port = link.remote[1]
+            self.endpoints.append(
+                Endpoint(
+                    port=port,
+                    sysids=tuple(sorted(link.vehicles)),
+                    pymavlink_url=f"udpin:{c.host}:{port}",
+                    mavsdk_url=f"udpin://{c.host}:{port}",
+                )
+            )
+
+    # ------------------------------------------------------------------ telemetry
+
+    def _schedule(self, index: int, msg_id: int, period: float, first_due: float) -> None:
+        key = (index, msg_id)
+        gen = self._gen.get(key, 0) + 1
+        self._gen[key] = gen
+        self._period[key] = period
+        self._seq += 1
+        heapq.heappush(self._heap, (first_due, self._seq, index, msg_id, gen))
+
+    def _set_rate(self, vehicle: EmulatedVehicle, msg_id: int, period: float | None) -> None:
+        key = (vehicle.index, msg_id)
+        if period is None:
+            self._gen[key] = self._gen.get(key, 0) + 1
+            self._period.pop(key, None)
+            return
+        self._schedule(vehicle.index, msg_id, period, self._clock.wall_s() + period)
+
+    def send_now(self, vehicle: EmulatedVehicle, msg_id: int) -> None:
+        """Encode and send message ``msg_id`` of ``vehicle`` at once."""
+        if vehicle.silent:
+            return
+        vehicle.mav.send(vehicle.build(msg_id))
+        self.messages_sent += 1
+        if msg_id == MSG_BATTERY_STATUS:
+            vehicle.mav.send(vehicle.soc_message())
+            self.messages_sent += 1
+
+    def _flush_events(self, vehicle: EmulatedVehicle) -> None:
+        while vehicle.events and not vehicle.silent:
+            text = vehicle.events.pop(0)
+            severity = 0 if text.startswith("EMERGENCY") else 4 if "failsafe" in text else 6
+            vehicle.mav.statustext_send(severity, text.encode()[:50])
+            if severity == 0:
+                self.send_now(vehicle, MSG_HEARTBEAT)
+
+    async def _telemetry_loop(self) -> None:
+        heap = self._heap
+        vehicles = self.vehicles
+        clock = self._clock
+        while True:
+            now = clock.wall_s()
+            horizon = now + _TICK_S
+            sim_now = clock.sim_s()
+            while heap and heap[0][0] <= horizon:
+                due, _, index, msg_id, gen = heapq.heappop(heap)
+                key = (index, msg_id)
+                if self._gen.get(key) != gen:
+                    continue
+                v = vehicles[index]
+                if v.silent:
+                    continue
+                v.advance_to(sim_now)
+                self.send_now(v, msg_id)
+                period = self._period[key]
+                nxt = due + period
+                if nxt < now:  # fell behind (e.g. a stalled loop): skip, never burst
+                    nxt = now + period * float(self._rng.uniform(0.5, 1.0))
+                self._seq += 1
+                heapq.heappush(heap, (nxt, self._seq, index, msg_id, gen))
+            delay = heap[0][0] - clock.wall_s() if heap else 0.1
+            await asyncio.sleep(min(max(delay, 0.0), 0.1))
+
+    async def _physics_loop(self) -> None:
+        clock = self._clock
+        while True:
+            sim_now = clock.sim_s()
+            wall = clock.wall_s()
+            for v, link in zip(self.vehicles, self._link_of, strict=True):
+                if v.silent:
+                    continue
+                if v.airborne or v.armed:
+                    v.advance_to(sim_now)
+                v.check_timers(wall, link.last_gcs_heartbeat_wall_s)
+                if v.events:
+                    self._flush_events(v)
+            await asyncio.sleep(_PHYSICS_PERIOD_S)
+
+    # ------------------------------------------------------------------ receive
+
+    def _on_message(self, link: Link, msg: Any, addr: tuple[str, int]) -> None:
+        msg_id = msg.get_msgId()
+        if msg_id < 0:
+            return  # BAD_DATA / unknown
+        src_sys = msg.get_srcSystem()
+        src_comp = msg.get_srcComponent()
+        if src_sys in link.vehicles and src_comp == 1:
+            return  # our own traffic echoed back
+        if msg_id == 0:  # HEARTBEAT of a GCS/controller: the link is alive
+            link.last_gcs_heartbeat_wall_s = self._clock.wall_s()
+            return
+        target = getattr(msg, "target_system", 0)
+        if target == 0:
+            targets = list(link.vehicles.values())
+        else:
+            v = link.vehicles.get(target)
+            if v is None:
+                return
+            targets = [v]
+        target_comp = getattr(msg, "target_component", 0)
+        if target_comp not in (0, 1):
+            return
+        for v in targets:
+            if v.lost:
+                continue  # a lost vehicle answers nothing
+            self._dispatch(v, msg, msg_id, src_sys, src_comp)
+            if v.events:
+                self._flush_events(v)
+
+    def _dispatch(
+        self, v: EmulatedVehicle, msg: Any, msg_id: int, src_sys: int, src_comp: int
+    ) -> None:
+        mav = v.mav
+        if msg_id == 76:  # COMMAND_LONG
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            self._command(v, msg.command, p, None, None, src_sys, src_comp)
+        elif msg_id == 75:  # COMMAND_INT
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, math.nan, math.nan, msg.z)
+            self._command(v, msg.command, p, msg.frame, (msg.x, msg.y), src_sys, src_comp)
+        elif msg_id == 86:  # SET_POSITION_TARGET_GLOBAL_INT
+            v.handle_setpoint(
+                msg.coordinate_frame, msg.type_mask, msg.lat_int, msg.lon_int, msg.alt
+            )
+        elif msg_id == 11:  # SET_MODE
+            result = v.set_mode_custom(msg.base_mode, msg.custom_mode)
+            mav.command_ack_send(11, result, 0, 0, src_sys, src_comp)
+        elif msg_id == 20:  # PARAM_REQUEST_READ
+            name = _param_name(msg.param_id)
+            if msg.param_index >= 0:
+                if msg.param_index < len(v.param_order):
+                    self._send_param(v, v.param_order[msg.param_index])
+            elif name in v.params:
+                self._send_param(v, name)
+        elif msg_id == 21:  # PARAM_REQUEST_LIST
+            for name in v.param_order:
+                self._send_param(v, name)
+        elif msg_id == 23:  # PARAM_SET
+            name = _param_name(msg.param_id)
+            if name in v.params:
+                v.set_param(name, float(msg.param_value))
+                self._send_param(v, name)
+        elif msg_id == 111:  # TIMESYNC
+            if msg.tc1 == 0:
+                mav.timesync_send(int(self._clock.sim_s() * 1e9), msg.ts1)
+        elif msg_id == 4:  # PING
+            if msg.target_system == 0:
+                mav.ping_send(msg.time_usec, msg.seq, src_sys, src_comp)
+        elif msg_id == 66:  # REQUEST_DATA_STREAM (legacy): position + status streams
+            rate = msg.req_message_rate if msg.start_stop else 0
+            period = 1.0 / min(rate, self.config.rates.max_rate_hz) if rate > 0 else None
+            for stream in (33, 1, 147, 245):
+                self._set_rate(v, stream, period)
+
+    def _command(
+        self,
+        v: EmulatedVehicle,
+        command: int,
+        p: tuple[float, ...],
+        frame: int | None,
+        xy: tuple[int, int] | None,
+        src_sys: int,
+        src_comp: int,
+    ) -> None:
+        result, replies = v.handle_command(command, p, frame, xy)
+        v.mav.command_ack_send(command, result, 0, 0, src_sys, src_comp)
+        for msg_id in replies:
+            if msg_id == MSG_AUTOPILOT_VERSION:
+                v.mav.send(v.build(msg_id))
+            else:
+                self.send_now(v, msg_id)
+
+    def _send_param(self, v: EmulatedVehicle, name: str) -> None:
+        v.mav.param_value_send(
+            name.encode(), v.params[name], 9, len(v.param_order), v.param_order.index(name)
+        )
+
+
+def _param_name(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return str(raw).split("\x00", 1)[0]
