@@ -61,9 +61,7 @@ def power_w(payload_kg: ArrayLike, params: EnergyParams = DEFAULT_PARAMS) -> Flo
     if np.any(m < 0):
         raise ValueError(f"payload_kg must be >= 0, got {payload_kg!r}")
     weight_n = params.gravity_m_s2 * (params.frame_mass_kg + params.battery_mass_kg + m)
-    denom = math.sqrt(
-        2.0 * params.n_rotors * params.air_density_kg_m3 * params.rotor_disc_area_m2
-    )
+    denom = math.sqrt(2.0 * params.n_rotors * params.air_density_kg_m3 * params.rotor_disc_area_m2)
     return _out(weight_n**1.5 / denom)
 
 
@@ -71,6 +69,16 @@ def discharge_rate_pct_s(
     payload_kg: ArrayLike, soh: ArrayLike, params: EnergyParams = DEFAULT_PARAMS
 ) -> FloatOrArray:
     """Magnitude of ``lambda_delivery`` in % of true capacity per second (> 0)."""
+    if type(payload_kg) is float and type(soh) is float:  # fast path for one UAV
+        if not (0.0 < soh <= 1.0):
+            raise ValueError(f"soh must be in (0, 1], got {soh!r}")
+        if payload_kg < 0:
+            raise ValueError(f"payload_kg must be >= 0, got {payload_kg!r}")
+        w = params.gravity_m_s2 * (params.frame_mass_kg + params.battery_mass_kg + payload_kg)
+        p = w**1.5 / math.sqrt(
+            2.0 * params.n_rotors * params.air_density_kg_m3 * params.rotor_disc_area_m2
+        )
+        return 100.0 * (p / 3600.0) / (params.capacity_wh * soh)
     s = _check_soh(soh)
     p = np.asarray(power_w(payload_kg, params))
     return _out(100.0 * (p / 3600.0) / (params.capacity_wh * s))

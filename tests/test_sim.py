@@ -1,0 +1,129 @@
+"""The fast simulator: identical to the 2-s reference, deterministic, and the paper's results."""
+
+import numpy as np
+import pytest
+
+from fleet_controller.config import SimConfig
+from fleet_controller.metrics import METRIC_KEYS
+from fleet_controller.sim import Simulation, run_trial
+
+DAY = 1 / 7
+
+STRATEGIES = [
+    "least-confident",
+    "most-confident",
+    "random",
+    "threshold-60",
+    "reservation",
+    "oracle",
+]
+
+
+@pytest.mark.parametrize("preset", ["paper", "authors"])
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_event_driven_equals_two_second_reference(strategy: str, preset: str) -> None:
+    """Jumping over idle slots gives exactly the event log of visiting every slot."""
+    for seed in (0, 1):
+        cfg = SimConfig.from_mapping(
+            {"strategy": strategy, "seed": seed, "weeks": 0.8 * DAY, "tau_min": 8.0, "uavs": 8},
+            preset=preset,
+        )
+        fast = Simulation(cfg, record_events=True).run()
+        slow = Simulation(cfg, skip_idle=False, record_events=True).run()
+        assert len(fast.events) > 100
+        assert fast.events == slow.events
+        fm, sm = dict(fast.metrics), dict(slow.metrics)
+        fm.pop("wall_s"), sm.pop("wall_s")
+        assert fm == sm
+
+
+def test_reference_agrees_under_a_growing_backlog() -> None:
+    """High load: long queues, whole cycles without bids, UAVs charging for hours."""
+    cfg = SimConfig(strategy="least-confident", seed=5, weeks=1.5 * DAY, tau_min=3.0, uavs=10)
+    fast = Simulation(cfg, record_events=True).run()
+    slow = Simulation(cfg, skip_idle=False, record_events=True).run()
+    assert fast.metrics["pending"] > 100
+    assert fast.events == slow.events
+
+
+def test_same_seed_same_run_other_seed_other_run() -> None:
+    cfg = SimConfig(weeks=DAY * 2, seed=11)
+    a, b = run_trial(cfg), run_trial(cfg)
+    a.pop("wall_s"), b.pop("wall_s")
+    assert a == b
+    c = run_trial(cfg.replace(seed=12))
+    assert c["config"]["soh"] != a["config"]["soh"]
+
+
+def test_streams_are_independent_of_strategy_and_horizon() -> None:
+    """SoH draws do not depend on the strategy; orders of a short run prefix a long one."""
+    a = Simulation(SimConfig(weeks=DAY, strategy="threshold-80", seed=3))
+    b = Simulation(SimConfig(weeks=3 * DAY, strategy="random", seed=3))
+    np.testing.assert_array_equal(a.soh, b.soh)
+    n = a._n_orders
+    np.testing.assert_array_equal(a._arrival, b._arrival[:n])
+    np.testing.assert_array_equal(a._dist, b._dist[:n])
+
+
+def test_metrics_record_and_conservation() -> None:
+    m = run_trial(SimConfig(weeks=2 * DAY, seed=2))
+    assert set(METRIC_KEYS) <= set(m)
+    assert m["orders"] == m["delivered"] + m["pending"]
+    assert len(m["config"]["soh"]) == 25
+    assert len(m["backlog_age_h_by_week"]) == 1 and len(m["decision_accuracy_by_week"]) == 1
+    assert m["sim_hours"] == pytest.approx(48)
+    assert m["lost"] == 0
+
+
+def test_first_order_arrives_at_zero_and_distances_follow_the_setting() -> None:
+    paper = Simulation(SimConfig(weeks=4.0, seed=0))
+    authors = Simulation(SimConfig.from_mapping({"weeks": 4.0, "seed": 0}, preset="authors"))
+    assert paper._arrival[0] == 0.0
+    assert paper._dist.mean() == pytest.approx(3500, rel=0.02)
+    assert authors._dist.mean() == pytest.approx(4095, rel=0.02)
+    gaps = np.diff(paper._arrival)
+    assert gaps.mean() == pytest.approx(1200, rel=0.03)
+
+
+def test_low_xi_loses_uavs_and_replaces_their_parcels() -> None:
+    m = run_trial(SimConfig(weeks=3 * DAY, xi=0.3, seed=1))
+    assert m["lost"] > 0
+    assert m["orders"] == m["delivered"] + m["pending"]
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values))
+
+
+@pytest.mark.slow
+def test_reproduces_the_papers_findings() -> None:
+    """Sec. 5.1 and 5.3 at tau = 20 min, 8 weeks, 25 UAVs, over 3 seeds."""
+    runs = {
+        s: [run_trial(SimConfig(strategy=s, tau_min=20.0, seed=k)) for k in range(3)]
+        for s in ("least-confident", "most-confident", "threshold-80")
+    }
+    lc, mc, th = runs["least-confident"], runs["most-confident"], runs["threshold-80"]
+    assert 3240 <= _median([r["delivered"] for r in lc]) <= 3960  # paper ~3600
+    assert _median([r["delivery_time_median_min"] for r in lc]) < 40  # paper ~17
+    assert sum(r["lost"] for r in lc + mc + th) == 0
+    assert _median([r["delivered"] for r in th]) < _median([r["delivered"] for r in lc]) - 400
+    assert _median([r["delivery_time_median_min"] for r in th]) > 1000  # paper > 6500
+    for a, b in zip(lc, mc, strict=True):
+        assert b["delivered"] < a["delivered"]
+
+
+@pytest.mark.slow
+def test_decision_accuracy_at_tau_15() -> None:
+    """Sec. 5.2: least confident reaches ~0.97 by week 8, above most confident."""
+    acc = {
+        s: [
+            run_trial(SimConfig(strategy=s, tau_min=15.0, seed=k))["decision_accuracy_by_week"]
+            for k in range(3)
+        ]
+        for s in ("least-confident", "most-confident")
+    }
+    lc8 = _median([a[-1] for a in acc["least-confident"]])
+    mc8 = _median([a[-1] for a in acc["most-confident"]])
+    assert lc8 >= 0.95
+    assert lc8 > mc8
+    assert _median([a[0] for a in acc["least-confident"]]) < lc8  # it learns
