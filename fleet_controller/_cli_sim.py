@@ -51,6 +51,11 @@ def add_config_arguments(p: argparse.ArgumentParser, *, horizon: bool = True) ->
     d.add_argument("--distance-range", type=_pair, metavar="LO,HI", help="order distances (m)")
     d.add_argument("--mass-range", type=_pair, metavar="LO,HI", help="parcel masses (kg)")
     d.add_argument("--soh", type=_pair, metavar="LO,HI", help="SoH ~ U(LO, HI)")
+    g.add_argument(
+        "--policies",
+        metavar="FILE.json",
+        help="start from a fleet-policy file (its SoH and learned policies)",
+    )
 
 
 _FLAG_FIELDS = {
@@ -65,6 +70,7 @@ _FLAG_FIELDS = {
     "delivery_radius": "delivery_radius_m",
     "soc_resolution": "soc_resolution_percent",
     "initial_fit": "initial_fit",
+    "policies": "policies",
 }
 
 
@@ -123,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``fleet sim``."""
     cfg = config_from_args(args)
     result = Simulation(cfg, skip_idle=not args.reference).run()
+    if args.export_policies:
+        result.fleet_policies().save(args.export_policies)
     if args.json:
         json.dump(result.metrics, sys.stdout)
         sys.stdout.write("\n")
@@ -141,6 +149,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     add_config_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--export-policies",
+        metavar="FILE.json",
+        help="write the fleet's SoH and learned policies at the end (start a run from them "
+        "with --policies)",
+    )
     p.add_argument(
         "--reference",
         action="store_true",

@@ -16,6 +16,9 @@ __all__ = ["main"]
 # (module, attribute) of every sub-command's ``register`` function, in --help order.
 _COMMANDS: tuple[str, ...] = (
     "fleet_controller._cli_sim",
+    "fleet_controller._cli_run",
+    "fleet_controller.sweep",
+    "fleet_controller.report",
     "mav_sim.cli",
     "fleet_controller.inspect",
 )

@@ -66,7 +66,9 @@ class SimConfig:
     """Everything that defines one trial. Validated when built; errors name the value.
 
     Units are in the names. ``tau_min`` is the mean inter-arrival time of orders; the
-    horizon is ``weeks`` (fractions allowed, e.g. ``weeks=1/7`` for a day).
+    horizon is ``weeks`` (fractions allowed, e.g. ``weeks=1/7`` for a day). ``policies``
+    names a fleet-policy file written by an earlier run (:mod:`fleet_controller.artefacts`):
+    the fleet then starts with those UAVs' SoH and learned policies (Sec. 5.4).
     """
 
     uavs: int = 25
@@ -92,6 +94,7 @@ class SimConfig:
     scaler_mean: tuple[float, float, float] = PAPER_MEAN
     scaler_scale: tuple[float, float, float] = PAPER_SCALE
     accuracy_samples: int = 1000
+    policies: str | None = None
     energy: energy.EnergyParams = field(default_factory=energy.EnergyParams)
     preset: str = "paper"
 
@@ -169,6 +172,8 @@ class SimConfig:
             raise ConfigError(
                 f"accuracy_samples must be a whole number >= 0, got {self.accuracy_samples!r}"
             )
+        if self.policies is not None and not isinstance(self.policies, str):
+            raise ConfigError(f"policies must be a file path, got {self.policies!r}")
         if not isinstance(self.energy, energy.EnergyParams):
             raise ConfigError(f"energy must be EnergyParams, got {self.energy!r}")
         if self.preset not in PRESETS:

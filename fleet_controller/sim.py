@@ -32,7 +32,9 @@ from typing import Any
 import numpy as np
 
 import energy
+from fleet_controller._exceptions import ConfigError
 from fleet_controller.agent import UavAgent
+from fleet_controller.artefacts import FleetPolicies
 from fleet_controller.config import WEEK_S, SimConfig
 from fleet_controller.fc import FulfilmentCentre
 from fleet_controller.messages import Bid, BidKind
@@ -65,6 +67,15 @@ class SimResult:
     events: list[tuple[Any, ...]] = field(default_factory=list)
     policies: list[dict[str, Any] | None] = field(default_factory=list)
     auctions: int = 0
+
+    def fleet_policies(self) -> FleetPolicies:
+        """The learned policies and SoH of the fleet at the end, for a later run."""
+        c = self.metrics["config"]
+        return FleetPolicies(
+            soh=tuple(c["soh"]),
+            policies=tuple(self.policies),
+            meta={k: c[k] for k in ("strategy", "tau_min", "weeks", "seed", "preset")},
+        )
 
 
 class Simulation:
@@ -101,7 +112,14 @@ class Simulation:
         self._draw_orders(*(np.random.default_rng(s) for s in streams[:3]))
         rng_soh = np.random.default_rng(streams[3])
         n = config.uavs
-        if config.soh is not None:
+        start = FleetPolicies.load(config.policies) if config.policies else None
+        if start is not None and len(start.soh) != n:
+            raise ConfigError(
+                f"policy file {config.policies!r} has {len(start.soh)} UAVs, uavs={n}"
+            )
+        if start is not None:
+            self.soh = np.asarray(start.soh, dtype=float)
+        elif config.soh is not None:
             self.soh = np.asarray(config.soh, dtype=float)
         else:
             self.soh = rng_soh.uniform(config.soh_min, config.soh_max, n)
@@ -122,6 +140,8 @@ class Simulation:
                 task_bounds=config.task_bounds,
                 rng=rng,
             )
+            if start is not None and self.strategy.learns and start.policies[i] is not None:
+                policy = LinearSvmPolicy.from_state(start.policies[i])  # type: ignore[arg-type]
             self.agents.append(self.strategy.make_agent(i, policy, xi=config.xi, rng=rng, params=p))
         self._acc_rng = np.random.default_rng(streams[5])
 

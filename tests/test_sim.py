@@ -127,3 +127,21 @@ def test_decision_accuracy_at_tau_15() -> None:
     assert lc8 >= 0.95
     assert lc8 > mc8
     assert _median([a[0] for a in acc["least-confident"]]) < lc8  # it learns
+
+
+def test_export_policies_and_start_from_them(tmp_path) -> None:
+    """Sec. 5.4 set-up: train, export, continue with the same fleet and its policies."""
+    first = Simulation(SimConfig(weeks=DAY, seed=4)).run()
+    path = tmp_path / "fleet.json"
+    first.fleet_policies().save(path)
+    second = Simulation(SimConfig(weeks=DAY, seed=8, policies=str(path)))
+    np.testing.assert_array_equal(second.soh, first.metrics["config"]["soh"])
+    for agent, state in zip(second.agents, first.policies, strict=True):
+        assert agent.policy.get_state() == state
+    assert second.run().metrics["decision_accuracy_by_week"][0] > 0.5
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(ValueError, match="not a fleet-policy file"):
+        Simulation(SimConfig(weeks=DAY, policies=str(bad)))
+    with pytest.raises(ValueError, match="has 25 UAVs, uavs=3"):
+        Simulation(SimConfig(weeks=DAY, uavs=3, policies=str(path)))
