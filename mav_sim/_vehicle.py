@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from energy import Battery, power_w
+from energy import Battery, discharge_rate_pct_s, power_w
 from mav_sim._geo import LocalFrame
 from mav_sim._pack import pack_voltage_v
 from mav_sim._profiles import AutopilotProfile, Behaviour
@@ -183,6 +183,9 @@ class EmulatedVehicle:
         self.last_setpoint_wall_s = -math.inf
         self.events: list[str] = []  # STATUSTEXTs waiting to be sent
         self._t = 0.0
+        self._charge_pending_s = 0.0
+        self._draw_key: tuple[float, float] | None = None
+        self._draw_value = (0.0, 1.0)
         self.params: dict[str, float] = dict(profile.params)
         self.params.update({"SIM_PAYLOAD_KG": 0.0, "SIM_BATT_SOH": float(soh)})
         self._set_setting("speed_m_s", config.energy.speed_m_s)
@@ -286,7 +289,7 @@ class EmulatedVehicle:
             armed=self.armed,
             mode=self.mode,
             landed_state=self.landed_state,
-            soc_percent=self.battery.soc_percent,
+            soc_percent=self.soc_percent,
             soh=self.battery.soh,
             payload_kg=self.payload_kg,
             consumed_wh=self.battery.consumed_wh,
@@ -307,9 +310,35 @@ class EmulatedVehicle:
                 self.vn = self.ve = self.vu = 0.0
                 self.current_a = 0.0
                 if not self.armed and not self.lost and math.hypot(self.n, self.e) <= HOME_RADIUS_M:
-                    self.battery.charge(dt)
+                    # The charging curve composes exactly (exp(-a) exp(-b) = exp(-(a+b))),
+                    # so charging time is pooled and applied when the SoC is read.
+                    self._charge_pending_s += dt
                 return
+            self._apply_charge()
             dt -= self._step(dt)
+
+    def _apply_charge(self) -> None:
+        if self._charge_pending_s > 0.0:
+            if self.battery.soc_percent < 100.0:
+                self.battery.charge(self._charge_pending_s)
+            self._charge_pending_s = 0.0
+
+    @property
+    def soc_percent(self) -> float:
+        """True state of charge (%), charging applied up to the last advance."""
+        self._apply_charge()
+        return self.battery.soc_percent
+
+    def _draw(self) -> tuple[float, float]:
+        """(power W, discharge %/s) for the current payload and SoH, from ``energy/``."""
+        key = (self.payload_kg, self.battery.soh)
+        if self._draw_key != key:
+            self._draw_key = key
+            self._draw_value = (
+                float(power_w(self.payload_kg, self.config.energy)),
+                float(discharge_rate_pct_s(self.payload_kg, self.battery.soh, self.config.energy)),
+            )
+        return self._draw_value
 
     def _vertical_rate(self, du: float) -> float:
         if self.falling:
@@ -337,7 +366,8 @@ class EmulatedVehicle:
         step = min(dt, seg)
         dying = False
         if not self.falling:
-            ttz = self.battery.time_to_discharge_to(0.0, self.payload_kg)
+            p_w, rate = self._draw()
+            ttz = max(self.battery.soc_percent, 0.0) / rate
             if ttz <= step:
                 step, dying = max(ttz, 0.0), True
         # motion
@@ -358,9 +388,8 @@ class EmulatedVehicle:
             self.vu = 0.0
         # energy
         if not self.falling and step > 0.0:
-            p = float(power_w(self.payload_kg, self.config.energy))
-            v = pack_voltage_v(self.battery.soc_percent, p)
-            self.current_a = p / v
+            v = pack_voltage_v(self.battery.soc_percent, p_w)
+            self.current_a = p_w / v
             self.battery.discharge(step, self.payload_kg)
             self.consumed_mah += self.current_a * step / 3.6
         if dying:
@@ -509,7 +538,7 @@ class EmulatedVehicle:
             if self.mode in self.profile.no_arm_modes:
                 self.events.append(f"Arm: mode {self.mode} not armable")
                 return MAV_RESULT_DENIED, []
-            if self.battery.soc_percent <= 0.0:
+            if self.soc_percent <= 0.0:
                 self.events.append("Arm: battery empty")
                 return MAV_RESULT_DENIED, []
             self.armed = True
@@ -673,7 +702,7 @@ class EmulatedVehicle:
     def remaining_percent(self) -> int:
         """battery_remaining as autopilots report it: whole percent, rounded up (like PX4),
         so ``remaining <= k`` holds exactly when ``SoC <= k`` for a whole ``k``."""
-        return max(0, min(100, math.ceil(self.battery.soc_percent - 1e-9)))
+        return max(0, min(100, math.ceil(self.soc_percent - 1e-9)))
 
     def build(self, msg_id: int) -> Any:
         """Encode message ``msg_id`` from the current state (pymavlink message object)."""
@@ -705,7 +734,7 @@ class EmulatedVehicle:
             return self._battery_status()
         if msg_id == MSG_SYS_STATUS:
             p = self._power_w()
-            v = pack_voltage_v(self.battery.soc_percent, p)
+            v = pack_voltage_v(self.soc_percent, p)
             return m.sys_status_encode(
                 _SENSORS,
                 _SENSORS,
@@ -760,16 +789,15 @@ class EmulatedVehicle:
         raise ValueError(f"message id {msg_id!r} is not emulated")
 
     def _power_w(self) -> float:
-        return float(power_w(self.payload_kg, self.config.energy)) if self.current_a else 0.0
+        return self._draw()[0] if self.current_a else 0.0
 
     def _battery_status(self) -> Any:
-        soc = self.battery.soc_percent
+        soc = self.soc_percent
         p = self._power_w()
         v = pack_voltage_v(soc, p)
         mv = min(round(v * 1000.0), 65534)
         if self.current_a > 0:
-            ttz = self.battery.time_to_discharge_to(0.0, self.payload_kg)
-            time_remaining = int(min(ttz, 2**31 - 1)) if math.isfinite(ttz) else 0
+            time_remaining = int(min(max(soc, 0.0) / self._draw()[1], 2**31 - 1))
         else:
             time_remaining = 0
         remaining = self.remaining_percent()
@@ -800,7 +828,7 @@ class EmulatedVehicle:
     def soc_message(self) -> Any:
         """NAMED_VALUE_FLOAT ``BATT_SOC``: the SoC with float resolution (percent)."""
         return self.mav.named_value_float_encode(
-            self.time_boot_ms(), b"BATT_SOC", float(self.battery.soc_percent)
+            self.time_boot_ms(), b"BATT_SOC", float(self.soc_percent)
         )
 
 
