@@ -23,9 +23,9 @@ __all__ = [
 
 
 def _finite(name: str, value: float) -> None:
-    if not (isinstance(value, int | float) and not isinstance(value, bool)) or not math.isfinite(
-        value
-    ):
+    if type(value) is float and value - value == 0.0:  # the common case, fast
+        return
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
 
 

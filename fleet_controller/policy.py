@@ -147,11 +147,13 @@ class LinearSvmPolicy:
     """
 
     __slots__ = (
+        "_coef",
         "_mu",
+        "_norm",
         "_sigma",
         "_t0",
+        "_w",
         "alpha",
-        "coef_",
         "initial_fit",
         "intercept_",
         "n_updates_",
@@ -188,7 +190,7 @@ class LinearSvmPolicy:
         typw = math.sqrt(1.0 / math.sqrt(self.alpha))
         initial_eta0 = typw / max(1.0, _dloss_modified_huber(-typw, 1.0))
         self._t0 = 1.0 / (initial_eta0 * self.alpha)
-        self.coef_ = np.zeros(3)
+        self._set_coef(np.zeros(3))
         self.intercept_ = 0.0
         self.t_ = 1.0
         self.n_updates_ = 0
@@ -206,6 +208,23 @@ class LinearSvmPolicy:
 
     # -- learning ----------------------------------------------------------------------
 
+    @property
+    def coef_(self) -> NDArray[np.float64]:
+        """``w`` on the standardised features (shape (3,))."""
+        return self._coef
+
+    @coef_.setter
+    def coef_(self, value: ArrayLike) -> None:
+        self._set_coef(np.asarray(value, dtype=float).reshape(3))
+
+    def _set_coef(self, coef: NDArray[np.float64]) -> None:
+        # w as Python floats and ||w||, cached: decisions are made far more often than updates
+        self._coef = coef
+        w0, w1, w2 = (float(v) for v in coef)
+        self._w = (w0, w1, w2)
+        n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        self._norm = n if n > 0 else 1.0
+
     def _scale(self, x: Sequence[float]) -> tuple[float, float, float]:
         mu, sg = self._mu, self._sigma
         return ((x[0] - mu[0]) / sg[0], (x[1] - mu[1]) / sg[1], (x[2] - mu[2]) / sg[2])
@@ -220,7 +239,7 @@ class LinearSvmPolicy:
         makes the result equal to scikit-learn's to the last few bits, not just in exact
         arithmetic.
         """
-        w0, w1, w2 = (float(v) for v in self.coef_)
+        w0, w1, w2 = self._w
         wscale = 1.0
         b = self.intercept_
         alpha, t0, t = self.alpha, self._t0, self.t_
@@ -241,7 +260,7 @@ class LinearSvmPolicy:
                 w2 += x2 * c
                 b += update
             t += 1.0
-        self.coef_ = np.array([w0 * wscale, w1 * wscale, w2 * wscale])
+        self._set_coef(np.array([w0 * wscale, w1 * wscale, w2 * wscale]))
         self.intercept_ = b
         self.t_ = t
         return sumloss
@@ -311,8 +330,8 @@ class LinearSvmPolicy:
 
     def score(self, distance_m: float, mass_kg: float, soc_percent: float) -> float:
         """``f(x)`` for one task (same arithmetic as :meth:`decision_function`)."""
-        mu, sg, w = self._mu, self._sigma, self.coef_
-        return float(
+        mu, sg, w = self._mu, self._sigma, self._w
+        return (
             (distance_m - mu[0]) / sg[0] * w[0]
             + (mass_kg - mu[1]) / sg[1] * w[1]
             + (soc_percent - mu[2]) / sg[2] * w[2]
@@ -322,15 +341,14 @@ class LinearSvmPolicy:
     @property
     def weight_norm(self) -> float:
         """``||w||_2`` (the intercept excluded); 1 if ``w = 0`` so bid values stay finite."""
-        n = math.sqrt(float(self.coef_ @ self.coef_))
-        return n if n > 0 else 1.0
+        return self._norm
 
     def bid(self, distance_m: float, mass_kg: float, soc_percent: float) -> BidDecision | None:
         """Bid ``f(x) / ||w||`` iff ``f(x) >= 0``."""
         f = self.score(distance_m, mass_kg, soc_percent)
         if f < 0.0:
             return None
-        return BidDecision(value=f / self.weight_norm, score=f)
+        return BidDecision(value=f / self._norm, score=f)
 
     def soc_window(
         self, distance_m: NDArray[np.float64], mass_kg: NDArray[np.float64]
@@ -386,7 +404,7 @@ class LinearSvmPolicy:
         coef = np.asarray(state["coef"], dtype=float)
         if coef.shape != (3,) or not np.all(np.isfinite(coef)):
             raise ConfigError(f"policy coef must be 3 finite numbers, got {state['coef']!r}")
-        p.coef_ = coef
+        p._set_coef(coef)
         p.intercept_ = float(state["intercept"])  # type: ignore[arg-type]
         p.t_ = float(state["t"])  # type: ignore[arg-type]
         p.n_updates_ = int(state.get("n_updates", 0))  # type: ignore[call-overload]
