@@ -7,7 +7,7 @@ simulator, so a run in any mode speaks one vocabulary.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from enum import StrEnum
 from typing import Any, ClassVar, Self
 
@@ -17,7 +17,10 @@ __all__ = [
     "BidKind",
     "DeliveryReport",
     "Message",
+    "OrderRejected",
+    "OrderRequest",
     "TaskAnnouncement",
+    "UavStatus",
     "message_from_dict",
 ]
 
@@ -76,10 +79,15 @@ class TaskAnnouncement(Message):
 
 
 class BidKind(StrEnum):
-    """An immediate bid, or a reservation bid (Sec. 5.4: deliver after charging)."""
+    """An immediate bid, a reservation bid (Sec. 5.4), or an explicit "no bid".
+
+    ``DECLINE`` lets the FC close an auction as soon as every UAV at the FC has answered
+    instead of waiting for the bid window to time out; it never wins.
+    """
 
     NOW = "now"
     RESERVATION = "reservation"
+    DECLINE = "decline"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -132,8 +140,57 @@ class DeliveryReport(Message):
             )
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class UavStatus(Message):
+    """An agent's liveness and availability, published on change and periodically.
+
+    ``available`` is true when the UAV waits at the FC and its vehicle link is healthy; the
+    FC only advertises while some UAV is available (rule (i)) and withdraws a UAV whose
+    status stops or says ``available=False``.
+    """
+
+    TYPE: ClassVar[str] = "status"
+    uav_id: int
+    state: str
+    available: bool
+    soc_percent: float = math.nan
+    time_s: float = 0.0
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OrderRequest(Message):
+    """An order submitted while running (MQTT topic or JSON lines file)."""
+
+    TYPE: ClassVar[str] = "order"
+    distance_m: float
+    mass_kg: float
+    bearing_deg: float = 0.0
+    request_id: str = ""
+
+    def __post_init__(self) -> None:
+        _finite("distance_m", self.distance_m)
+        _finite("mass_kg", self.mass_kg)
+        _finite("bearing_deg", self.bearing_deg)
+        if self.distance_m <= 0:
+            raise ValueError(f"distance_m must be > 0, got {self.distance_m!r}")
+        if self.mass_kg < 0:
+            raise ValueError(f"mass_kg must be >= 0, got {self.mass_kg!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OrderRejected(Message):
+    """The FC refused a submitted order; ``reason`` says why."""
+
+    TYPE: ClassVar[str] = "rejected"
+    reason: str
+    request: dict[str, Any] = field(default_factory=dict)
+    request_id: str = ""
+
+
 _TYPES: dict[str, type[Message]] = {
-    c.TYPE: c for c in (TaskAnnouncement, Bid, Award, DeliveryReport)
+    c.TYPE: c
+    for c in (TaskAnnouncement, Bid, Award, DeliveryReport, UavStatus, OrderRequest, OrderRejected)
 }
 
 
