@@ -111,6 +111,7 @@ async def test_tlog_is_read_back_by_mavutil(tmp_path, udp_ports, gcs_class) -> N
         def talk():
             gcs = gcs_class(fleet.endpoints[0].pymavlink_url)
             try:
+                assert gcs.wait("HEARTBEAT", sysid=1) is not None
                 assert gcs.wait("HEARTBEAT", sysid=2) is not None
                 return gcs.command(2, 512, 242)
             finally:
