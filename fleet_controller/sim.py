@@ -42,7 +42,7 @@ from fleet_controller.metrics import n_weeks, summarize
 from fleet_controller.orders import Order
 from fleet_controller.policy import LinearSvmPolicy
 
-__all__ = ["SimResult", "Simulation", "run_trial"]
+__all__ = ["SimResult", "Simulation", "fleet_soh", "order_schedule", "run_trial"]
 
 # Event priorities at equal times: arrivals and flight events first, then reservation
 # checks (they happen "at the slot"), then end-of-week measurements.
@@ -108,21 +108,27 @@ class Simulation:
         self._q = config.soc_resolution_percent
         self._inv_q = round(1.0 / self._q) if 0 < self._q < 1 else 0
 
-        streams = np.random.SeedSequence(config.seed).spawn(6)
-        self._draw_orders(*(np.random.default_rng(s) for s in streams[:3]))
-        rng_soh = np.random.default_rng(streams[3])
+        streams = _streams(config.seed)
+        sched = order_schedule(config)
+        self._arrival, self._dist, self._mass, self._bearing = sched
+        self._n_orders = n_orders = sched[0].size
+        self._orders = [
+            Order(
+                order_id=k,
+                arrival_s=float(sched[0][k]),
+                distance_m=float(sched[1][k]),
+                mass_kg=float(sched[2][k]),
+                bearing_deg=float(sched[3][k]),
+            )
+            for k in range(n_orders)
+        ]
         n = config.uavs
         start = FleetPolicies.load(config.policies) if config.policies else None
         if start is not None and len(start.soh) != n:
             raise ConfigError(
                 f"policy file {config.policies!r} has {len(start.soh)} UAVs, uavs={n}"
             )
-        if start is not None:
-            self.soh = np.asarray(start.soh, dtype=float)
-        elif config.soh is not None:
-            self.soh = np.asarray(config.soh, dtype=float)
-        else:
-            self.soh = rng_soh.uniform(config.soh_min, config.soh_max, n)
+        self.soh = np.asarray(start.soh, dtype=float) if start is not None else fleet_soh(config)
         self._soh = [float(v) for v in self.soh]
         uav_streams = streams[4].spawn(n)
         self.agents: list[UavAgent] = []
@@ -170,43 +176,6 @@ class Simulation:
         self.accuracy: list[float] = []
 
     # -- set-up ------------------------------------------------------------------------------
-
-    def _draw_orders(
-        self, rng_t: np.random.Generator, rng_d: np.random.Generator, rng_m: np.random.Generator
-    ) -> None:
-        """All orders of the horizon: t_1 = 0, t_{j+1} = t_j + Exp(mean tau)."""
-        cfg = self.cfg
-        horizon, tau = cfg.horizon_s, cfg.tau_s
-        gaps: list[np.ndarray] = []
-        total = 0.0
-        while total < horizon:  # fixed-size draws keep a longer horizon's prefix identical
-            g = rng_t.exponential(tau, 4096)
-            gaps.append(g)
-            total += float(g.sum())
-        t = np.concatenate(([0.0], np.cumsum(np.concatenate(gaps))))
-        t = t[t < horizon]
-        n = t.size
-        if cfg.distance_distribution == "uniform":
-            d = rng_d.uniform(cfg.distance_min_m, cfg.distance_max_m, n)
-        else:  # uniform over the annulus area, as the authors' code draws it
-            d = np.sqrt(rng_d.uniform(cfg.distance_min_m**2, cfg.distance_max_m**2, n))
-        bearing = rng_d.uniform(0.0, 360.0, n)
-        m = rng_m.uniform(cfg.mass_min_kg, cfg.mass_max_kg, n)
-        self._arrival = t
-        self._dist = d
-        self._mass = m
-        self._bearing = bearing
-        self._n_orders = n
-        self._orders = [
-            Order(
-                order_id=k,
-                arrival_s=float(t[k]),
-                distance_m=float(d[k]),
-                mass_kg=float(m[k]),
-                bearing_deg=float(bearing[k]),
-            )
-            for k in range(n)
-        ]
 
     # -- observations ------------------------------------------------------------------------
 
@@ -596,6 +565,49 @@ class Simulation:
         return SimResult(
             metrics=metrics, events=self.events, policies=policies, auctions=self.auctions
         )
+
+
+def _streams(seed: int) -> list[np.random.SeedSequence]:
+    """Independent streams: arrivals, distances, masses, SoH, per-UAV agents, accuracy."""
+    return np.random.SeedSequence(seed).spawn(6)
+
+
+def order_schedule(
+    config: SimConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All orders of the horizon: ``(arrival_s, distance_m, mass_kg, bearing_deg)`` arrays.
+
+    ``t_1 = 0``, ``t_{j+1} = t_j + Exp(mean tau)``. Each quantity has its own stream and is
+    drawn in fixed-size blocks, so a longer horizon only appends orders. The fast simulator
+    and the asyncio FC draw the same orders from the same seed.
+    """
+    s = _streams(config.seed)
+    rng_t, rng_d, rng_m = (np.random.default_rng(x) for x in s[:3])
+    horizon, tau = config.horizon_s, config.tau_s
+    gaps: list[np.ndarray] = []
+    total = 0.0
+    while total < horizon:
+        g = rng_t.exponential(tau, 4096)
+        gaps.append(g)
+        total += float(g.sum())
+    t = np.concatenate(([0.0], np.cumsum(np.concatenate(gaps))))
+    t = t[t < horizon]
+    n = t.size
+    if config.distance_distribution == "uniform":
+        d = rng_d.uniform(config.distance_min_m, config.distance_max_m, n)
+    else:  # uniform over the annulus area, as the authors' code draws it
+        d = np.sqrt(rng_d.uniform(config.distance_min_m**2, config.distance_max_m**2, n))
+    bearing = rng_d.uniform(0.0, 360.0, n)
+    m = rng_m.uniform(config.mass_min_kg, config.mass_max_kg, n)
+    return t, d, m, bearing
+
+
+def fleet_soh(config: SimConfig) -> np.ndarray:
+    """Each UAV's true SoH: ``config.soh`` if given, else U(soh_min, soh_max) from the seed."""
+    if config.soh is not None:
+        return np.asarray(config.soh, dtype=float)
+    rng = np.random.default_rng(_streams(config.seed)[3])
+    return rng.uniform(config.soh_min, config.soh_max, config.uavs)
 
 
 def run_trial(config: SimConfig, **kwargs: Any) -> dict[str, Any]:
