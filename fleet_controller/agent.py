@@ -30,7 +30,7 @@ from fleet_controller._exceptions import InvalidTransition
 from fleet_controller.messages import Award, Bid, BidKind, TaskAnnouncement
 from fleet_controller.policy import BiddingPolicy
 
-__all__ = ["Attempt", "UavAgent", "UavState"]
+__all__ = ["Attempt", "LinearTrend", "UavAgent", "UavState"]
 
 
 class UavState(StrEnum):
@@ -225,6 +225,18 @@ class UavAgent:
             return a.order_id
         return None
 
+    def scrub(self, now_s: float) -> int:
+        """The take-off failed on the ground (e.g. a command was never acknowledged).
+
+        No attempt was made, so nothing is learned; the order goes back to the FC.
+        """
+        self._require("scrub", UavState.DELIVER, UavState.PREPARE)
+        a = self.attempt
+        assert a is not None
+        self.attempt = None
+        self.state = UavState.WAIT
+        return a.order_id
+
     def lost(self, now_s: float) -> int | None:
         """SoC reached 0 in the air. Returns the id of a parcel that went down with it."""
         self._require("lost", UavState.DELIVER, UavState.RETURN)
@@ -232,3 +244,53 @@ class UavAgent:
         carrying = a is not None and (self.state is UavState.DELIVER or a.outcome == "aborted")
         self.state = UavState.LOST
         return a.order_id if (a is not None and carrying) else None
+
+
+class LinearTrend:
+    """Least-squares line through the recent ``(time_s, value)`` samples of one flight phase.
+
+    In flight the SoC falls linearly (constant power for a given payload), so two samples
+    predict exactly when it will cross the abort threshold; the runtime uses this to abort
+    at the right SoC however coarse the telemetry is at high speedups.
+    """
+
+    __slots__ = ("_pts", "keep")
+
+    def __init__(self, keep: int = 6) -> None:
+        self.keep = keep
+        self._pts: list[tuple[float, float]] = []
+
+    def clear(self) -> None:
+        """Forget every sample (a new flight phase starts)."""
+        self._pts.clear()
+
+    def add(self, t: float, v: float) -> None:
+        """Add a sample (samples at an already-seen time replace it)."""
+        if self._pts and t <= self._pts[-1][0]:
+            if t == self._pts[-1][0]:
+                self._pts[-1] = (t, v)
+            return
+        self._pts.append((t, v))
+        if len(self._pts) > self.keep:
+            del self._pts[0]
+
+    def slope(self) -> float | None:
+        """Value change per second, or ``None`` with fewer than two samples."""
+        n = len(self._pts)
+        if n < 2:
+            return None
+        mt = sum(p[0] for p in self._pts) / n
+        mv = sum(p[1] for p in self._pts) / n
+        den = sum((p[0] - mt) ** 2 for p in self._pts)
+        if den <= 0:
+            return None
+        return sum((p[0] - mt) * (p[1] - mv) for p in self._pts) / den
+
+    def time_at(self, value: float) -> float | None:
+        """When the line reaches ``value`` (``None`` if it does not head there)."""
+        s = self.slope()
+        if s is None or s == 0:
+            return None
+        t_last, v_last = self._pts[-1]
+        t = t_last + (value - v_last) / s
+        return t if t >= t_last or (value - v_last) * s >= 0 else None

@@ -42,7 +42,14 @@ from fleet_controller.metrics import n_weeks, summarize
 from fleet_controller.orders import Order
 from fleet_controller.policy import LinearSvmPolicy
 
-__all__ = ["SimResult", "Simulation", "fleet_soh", "order_schedule", "run_trial"]
+__all__ = [
+    "SimResult",
+    "Simulation",
+    "build_agents",
+    "fleet_soh",
+    "order_schedule",
+    "run_trial",
+]
 
 # Event priorities at equal times: arrivals and flight events first, then reservation
 # checks (they happen "at the slot"), then end-of-week measurements.
@@ -130,25 +137,7 @@ class Simulation:
             )
         self.soh = np.asarray(start.soh, dtype=float) if start is not None else fleet_soh(config)
         self._soh = [float(v) for v in self.soh]
-        uav_streams = streams[4].spawn(n)
-        self.agents: list[UavAgent] = []
-        for i in range(n):
-            rng = np.random.default_rng(uav_streams[i])
-            policy = self.strategy.make_policy(
-                soh=float(self.soh[i]),
-                xi=config.xi,
-                delivery_radius_m=config.delivery_radius_m,
-                params=p,
-                alpha=config.alpha,
-                mean=config.scaler_mean,
-                scale=config.scaler_scale,
-                initial_fit=config.initial_fit,  # type: ignore[arg-type]
-                task_bounds=config.task_bounds,
-                rng=rng,
-            )
-            if start is not None and self.strategy.learns and start.policies[i] is not None:
-                policy = LinearSvmPolicy.from_state(start.policies[i])  # type: ignore[arg-type]
-            self.agents.append(self.strategy.make_agent(i, policy, xi=config.xi, rng=rng, params=p))
+        self.agents = build_agents(config, self.soh, start=start)
         self._acc_rng = np.random.default_rng(streams[5])
 
         self.fc = FulfilmentCentre(self.strategy.rule, advert_period_s=self._period)
@@ -600,6 +589,37 @@ def order_schedule(
     bearing = rng_d.uniform(0.0, 360.0, n)
     m = rng_m.uniform(config.mass_min_kg, config.mass_max_kg, n)
     return t, d, m, bearing
+
+
+def build_agents(
+    config: SimConfig, soh: np.ndarray, *, start: FleetPolicies | None = None
+) -> list[UavAgent]:
+    """The fleet's agents with their initial policies, each from its own stream.
+
+    Shared by the fast simulator and the asyncio runtime so that both start from the same
+    policies for the same seed (``start`` overrides them with exported ones).
+    """
+    strategy = config.parsed_strategy
+    uav_streams = _streams(config.seed)[4].spawn(config.uavs)
+    agents = []
+    for i in range(config.uavs):
+        rng = np.random.default_rng(uav_streams[i])
+        policy = strategy.make_policy(
+            soh=float(soh[i]),
+            xi=config.xi,
+            delivery_radius_m=config.delivery_radius_m,
+            params=config.energy,
+            alpha=config.alpha,
+            mean=config.scaler_mean,
+            scale=config.scaler_scale,
+            initial_fit=config.initial_fit,  # type: ignore[arg-type]
+            task_bounds=config.task_bounds,
+            rng=rng,
+        )
+        if start is not None and strategy.learns and start.policies[i] is not None:
+            policy = LinearSvmPolicy.from_state(start.policies[i])  # type: ignore[arg-type]
+        agents.append(strategy.make_agent(i, policy, xi=config.xi, rng=rng, params=config.energy))
+    return agents
 
 
 def fleet_soh(config: SimConfig) -> np.ndarray:
