@@ -1,0 +1,1304 @@
+"""The MAVLink implementation of the Vehicle seam, on pymavlink's codec and asyncio sockets.
+
+Two layers:
+
+- :class:`MavlinkLink` is one transport (``udpin:HOST:PORT``, ``udpout:HOST:PORT`` or
+  ``tcp:HOST:PORT``) carrying any number of vehicles, told apart by system id. It parses
+  every frame once, sends our GCS HEARTBEAT at 1 Hz (wall) and signs outgoing frames when
+  given a MAVLink 2 key. It is an async context manager owning one TaskGroup.
+- :class:`MavlinkVehicle` is one vehicle on a link, implementing
+  :class:`fleet_controller.vehicles.Vehicle`: an autopilot profile picked from
+  HEARTBEAT.autopilot (``_mavlink_profiles``), commands with retries until COMMAND_ACK,
+  readiness checks, stream requests and telemetry iterators.
+
+Usage::
+
+    async with MavlinkLink("udpin:127.0.0.1:14540") as link:
+        async with await link.vehicle(sysid=1) as vehicle:
+            await vehicle.wait_ready()
+            await vehicle.arm()
+            await vehicle.takeoff(20.0)
+
+    # or one vehicle with its own link (e.g. ArduPilot SITL SERIAL0):
+    async with MavlinkVehicle.from_url("tcp:127.0.0.1:5760") as vehicle:
+        ...
+
+Only pymavlink's ``MAVLink`` encoder/parser objects are used (never ``mavutil.mavfile``),
+so nothing blocks the event loop. Errors are :class:`~fleet_controller.LinkError`,
+:class:`~fleet_controller.LinkTimeout` and :class:`~fleet_controller.CommandRejected`;
+OSErrors are translated at the edge.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import time
+from collections.abc import AsyncIterator, Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")  # before anything imports pymavlink.mavutil
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from fleet_controller._exceptions import (
+    CommandRejected,
+    ConfigError,
+    LinkError,
+    LinkTimeout,
+)
+from fleet_controller._mavlink_common import SampleFanout, command_rejected
+from fleet_controller._mavlink_profiles import (
+    PROFILES,
+    AutopilotProfile,
+    profile_for,
+)
+from fleet_controller.vehicles import (
+    BatterySample,
+    LandedState,
+    PositionSample,
+    VehicleStatus,
+)
+
+__all__ = [
+    "PROFILES",
+    "AutopilotProfile",
+    "LinkConfig",
+    "MavlinkLink",
+    "MavlinkVehicle",
+    "VehicleConfig",
+    "parse_url",
+]
+
+log = logging.getLogger("fleet_controller.mavlink")
+
+# MAVLink constants (common.xml)
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
+MAV_STATE_EMERGENCY = 6
+MAV_RESULT_IN_PROGRESS = 5
+MAV_FRAME_GLOBAL = 0
+MAV_PARAM_TYPE_REAL32 = 9
+MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
+EKF_POS_HORIZ_ABS = 16
+EKF_CONST_POS_MODE = 128
+EKF_PRED_POS_HORIZ_ABS = 512
+
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_DO_REPOSITION = 192
+CMD_DO_GRIPPER = 211
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+COMMAND_NAMES = {
+    CMD_NAV_RETURN_TO_LAUNCH: "NAV_RETURN_TO_LAUNCH",
+    CMD_NAV_LAND: "NAV_LAND",
+    CMD_NAV_TAKEOFF: "NAV_TAKEOFF",
+    CMD_DO_SET_MODE: "DO_SET_MODE",
+    CMD_DO_REPOSITION: "DO_REPOSITION",
+    CMD_DO_GRIPPER: "DO_GRIPPER",
+    CMD_COMPONENT_ARM_DISARM: "COMPONENT_ARM_DISARM",
+    CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
+    CMD_REQUEST_MESSAGE: "REQUEST_MESSAGE",
+}
+
+MSG_HEARTBEAT = 0
+MSG_SYS_STATUS = 1
+MSG_SYSTEM_TIME = 2
+MSG_GLOBAL_POSITION_INT = 33
+MSG_BATTERY_STATUS = 147
+MSG_HOME_POSITION = 242
+MSG_EXTENDED_SYS_STATE = 245
+MSG_NAMED_VALUE_FLOAT = 251
+
+#: ``set_telemetry_rate`` kinds -> message ids.
+TELEMETRY_KINDS: dict[str, tuple[int, ...]] = {
+    "battery": (MSG_BATTERY_STATUS, MSG_NAMED_VALUE_FLOAT),
+    "position": (MSG_GLOBAL_POSITION_INT,),
+    "status": (MSG_EXTENDED_SYS_STATE, MSG_SYS_STATUS),
+    "system_time": (MSG_SYSTEM_TIME,),
+}
+
+_LANDED = {
+    1: LandedState.ON_GROUND,
+    2: LandedState.IN_AIR,
+    3: LandedState.TAKEOFF,
+    4: LandedState.LANDING,
+}
+_SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps: 10 us units since 2015-01-01
+_PAYLOAD_PARAM = "SIM_PAYLOAD_KG"
+
+
+def _signing_timestamp() -> int:
+    return int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+
+
+def _check(name: str, ok: bool, value: object) -> None:
+    if not ok:
+        raise ConfigError(f"{name} is invalid: {value!r}")
+
+
+# ---------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LinkConfig:
+    """How a :class:`MavlinkLink` presents itself.
+
+    Parameters
+    ----------
+    source_system, source_component : int, default 255 and 190
+        Our ids (QGroundControl's; 190 = MAV_COMP_ID_MISSIONPLANNER).
+    heartbeat_period_s : float, default 1
+        Wall seconds between our GCS HEARTBEATs (vehicles' GCS failsafes watch them).
+    signing_key : bytes or None
+        32-byte MAVLink 2 key: outgoing frames are signed and incoming signatures checked.
+    signing_link_id : int, default 0
+        Link id put in our signatures.
+    allow_unsigned : bool, default False
+        With a key, still accept unsigned incoming frames (badly signed ones never are).
+    tcp_reconnect_s : float, default 1
+        Wall seconds between reconnection attempts after a TCP link drops.
+    """
+
+    source_system: int = 255
+    source_component: int = 190
+    heartbeat_period_s: float = 1.0
+    signing_key: bytes | None = None
+    signing_link_id: int = 0
+    allow_unsigned: bool = False
+    tcp_reconnect_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check("source_system", 1 <= self.source_system <= 255, self.source_system)
+        _check("source_component", 0 <= self.source_component <= 255, self.source_component)
+        _check("heartbeat_period_s", 0 < self.heartbeat_period_s <= 5, self.heartbeat_period_s)
+        _check(
+            "signing_key",
+            self.signing_key is None
+            or (isinstance(self.signing_key, bytes) and len(self.signing_key) == 32),
+            self.signing_key,
+        )
+        _check("signing_link_id", 0 <= self.signing_link_id <= 255, self.signing_link_id)
+        _check("tcp_reconnect_s", self.tcp_reconnect_s > 0, self.tcp_reconnect_s)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VehicleConfig:
+    """How a :class:`MavlinkVehicle` talks to its vehicle (all times are wall seconds).
+
+    Parameters
+    ----------
+    command_timeout_s : float, default 0.5
+        Wait for a COMMAND_ACK (or PARAM_VALUE) before sending again.
+    command_tries : int, default 5
+        Sends per command before :class:`~fleet_controller.LinkTimeout`.
+    heartbeat_timeout_s : float, default 3
+        ``status.connected`` turns False after this long without a HEARTBEAT (MAVSDK's 3 s).
+    connect_timeout_s : float, default 10
+        How long ``__aenter__`` waits for the first HEARTBEAT.
+    home_request_period_s : float, default 2
+        REQUEST_MESSAGE(HOME_POSITION) is repeated this often until home is known.
+    position_rate_hz, battery_rate_hz, status_rate_hz : float, default 5, 2 and 1
+        Stream rates requested with SET_MESSAGE_INTERVAL (0 leaves the vehicle's default).
+    request_streams : bool, default True
+        Send the stream requests at start and after every reconnection.
+    """
+
+    command_timeout_s: float = 0.5
+    command_tries: int = 5
+    heartbeat_timeout_s: float = 3.0
+    connect_timeout_s: float = 10.0
+    home_request_period_s: float = 2.0
+    position_rate_hz: float = 5.0
+    battery_rate_hz: float = 2.0
+    status_rate_hz: float = 1.0
+    request_streams: bool = True
+
+    def __post_init__(self) -> None:
+        _check("command_timeout_s", self.command_timeout_s > 0, self.command_timeout_s)
+        _check("command_tries", self.command_tries >= 1, self.command_tries)
+        _check("heartbeat_timeout_s", self.heartbeat_timeout_s > 0, self.heartbeat_timeout_s)
+        _check("connect_timeout_s", self.connect_timeout_s > 0, self.connect_timeout_s)
+        _check("home_request_period_s", self.home_request_period_s > 0, self.home_request_period_s)
+        for name in ("position_rate_hz", "battery_rate_hz", "status_rate_hz"):
+            value = getattr(self, name)
+            _check(name, math.isfinite(value) and value >= 0, value)
+
+
+# ---------------------------------------------------------------------------- URLs
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """``(scheme, host, port)`` of a link URL; raises ConfigError.
+
+    Accepted: ``udpin:HOST:PORT`` (listen; ``udp:`` is an alias, as in pymavlink),
+    ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` (client; ``tcpout:`` is an alias). The
+    MAVSDK spelling with ``://`` is accepted too.
+    """
+    scheme, sep, rest = url.partition(":")
+    rest = rest.removeprefix("//")
+    host, sep2, port_s = rest.rpartition(":")
+    aliases = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpout": "tcp"}
+    if not sep or not sep2 or scheme not in aliases or not port_s.isdigit():
+        raise ConfigError(f"link URL must look like udpin:HOST:PORT, got {url!r}")
+    port = int(port_s)
+    if not 0 <= port <= 65535 or (port == 0 and aliases[scheme] != "udpin"):
+        raise ConfigError(f"link URL port out of range: {url!r}")
+    return aliases[scheme], host or "0.0.0.0", port
+
+
+# ---------------------------------------------------------------------------- the link
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._link._feed(data, addr, datagram=True)
+
+    def error_received(self, exc: Exception) -> None:
+        pass  # ICMP port unreachable while the far end is not up yet: keep going
+
+
+class _Stream(asyncio.Protocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def data_received(self, data: bytes) -> None:
+        self._link._feed(data, None, datagram=False)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._link._stream_lost(self)
+
+
+@dataclass(slots=True)
+class _Seen:
+    """What the link knows about one system id."""
+
+    compid: int
+    autopilot: int
+    mav_type: int
+    addr: tuple[str, int] | None
+
+
+class MavlinkLink:
+    """One MAVLink transport carrying one or more vehicles (an async context manager).
+
+    Parameters
+    ----------
+    url : str
+        ``udpin:HOST:PORT`` (listen; replies go to the address each sysid speaks from),
+        ``udpout:HOST:PORT`` or ``tcp:HOST:PORT`` (client, e.g. ArduPilot SITL SERIAL0).
+    config : LinkConfig
+        Our ids, heartbeat period, signing.
+    """
+
+    def __init__(self, url: str, config: LinkConfig | None = None) -> None:
+        self.url = url
+        self._scheme, self._host, self._port = parse_url(url)
+        self.config = config if config is not None else LinkConfig()
+        c = self.config
+        self.mav = mavlink2.MAVLink(
+            None, srcSystem=c.source_system, srcComponent=c.source_component
+        )
+        self._parser = mavlink2.MAVLink(None)
+        self._parser.robust_parsing = True
+        if c.signing_key is not None:
+            for m in (self.mav, self._parser):
+                m.signing.secret_key = c.signing_key
+                m.signing.timestamp = _signing_timestamp()
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = c.signing_link_id
+            if c.allow_unsigned:
+                self._parser.signing.allow_unsigned_callback = lambda mav, msg_id: True
+        self._transport: asyncio.BaseTransport | None = None
+        self._stream: _Stream | None = None
+        self._stream_down = asyncio.Event()
+        self._seen: dict[int, _Seen] = {}
+        self._new_vehicle = asyncio.Event()
+        self._claimed: set[int] = set()
+        self._handlers: dict[int, Callable[[Any], None]] = {}
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._closed = False
+        self.rx_frames = 0
+        self.rx_bad = 0
+        self.tx_frames = 0
+
+    def __repr__(self) -> str:
+        return f"MavlinkLink({self.url!r}, vehicles={sorted(self._seen)})"
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> MavlinkLink:
+        await self._open()
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        name = f"mavlink[{self.url}]"
+        self._tasks = [self._tg.create_task(self._heartbeat_loop(), name=f"{name}.heartbeat")]
+        if self._scheme == "tcp":
+            self._tasks.append(
+                self._tg.create_task(self._reconnect_loop(), name=f"{name}.tcp_reconnect")
+            )
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self._closed = True
+        for task in self._tasks:
+            task.cancel()
+        exc_type = exc_info[0] if exc_info else None
+        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
+        try:
+            if self._tg is not None:
+                await self._tg.__aexit__(*passed)  # type: ignore[arg-type]
+        finally:
+            self._tg = None
+            if self._transport is not None:
+                self._transport.close()
+                self._transport = None
+            # let the transport's close callbacks run, so no socket outlives the block
+            await asyncio.sleep(0)
+
+    async def _open(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            if self._scheme == "udpin":
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagrams(self), local_addr=(self._host, self._port)
+                )
+                self._transport = transport
+            elif self._scheme == "udpout":
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagrams(self), remote_addr=(self._host, self._port)
+                )
+                self._transport = transport
+            else:
+                await self._connect_tcp()
+        except OSError as exc:
+            raise LinkError(f"cannot open {self.url}: {exc}") from exc
+
+    async def _connect_tcp(self) -> None:
+        loop = asyncio.get_running_loop()
+        proto = _Stream(self)
+        transport, _ = await loop.create_connection(lambda: proto, self._host, self._port)
+        self._parser.buf = bytearray()  # a fresh stream: drop half a frame of the old one
+        self._parser.buf_index = 0
+        self._stream = proto
+        self._transport = transport
+        self._stream_down.clear()
+
+    def _stream_lost(self, proto: _Stream) -> None:
+        if proto is self._stream:
+            self._stream = None
+            self._transport = None
+            self._stream_down.set()
+
+    async def _reconnect_loop(self) -> None:
+        while True:
+            await self._stream_down.wait()
+            log.warning("%s: TCP connection lost, reconnecting", self.url)
+            while not self._closed:
+                await asyncio.sleep(self.config.tcp_reconnect_s)
+                try:
+                    await self._connect_tcp()
+                    break
+                except OSError as exc:
+                    log.debug("%s: reconnect failed: %s", self.url, exc)
+
+    async def _heartbeat_loop(self) -> None:
+        period = self.config.heartbeat_period_s
+        due = time.monotonic()
+        while True:
+            self.send(self.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 4, 3))
+            due += period
+            await asyncio.sleep(max(0.0, due - time.monotonic()))
+
+    # ------------------------------------------------------------------ discovery
+
+    @property
+    def sysids(self) -> list[int]:
+        """System ids of the vehicles heard so far."""
+        return sorted(self._seen)
+
+    def seen(self, sysid: int) -> tuple[int, int] | None:
+        """``(compid, autopilot)`` of vehicle ``sysid``'s first HEARTBEAT, None if unheard."""
+        s = self._seen.get(sysid)
+        return None if s is None else (s.compid, s.autopilot)
+
+    async def discover(self, n: int, *, timeout_s: float = 10.0) -> list[int]:
+        """Wait until ``n`` vehicles have sent a HEARTBEAT; their sorted system ids."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                while len(self._seen) < n:
+                    self._new_vehicle.clear()
+                    await self._new_vehicle.wait()
+        except TimeoutError as exc:
+            raise LinkTimeout(
+                f"{self.url}: {len(self._seen)} of {n} vehicles seen after {timeout_s} s"
+            ) from exc
+        return self.sysids
+
+    async def wait_sysid(self, sysid: int | None = None, *, timeout_s: float = 10.0) -> int:
+        """Wait for a HEARTBEAT from ``sysid`` (None: any vehicle not yet claimed)."""
+
+        def pick() -> int | None:
+            if sysid is not None:
+                return sysid if sysid in self._seen else None
+            free = [s for s in sorted(self._seen) if s not in self._claimed]
+            return free[0] if free else None
+
+        try:
+            async with asyncio.timeout(timeout_s):
+                while pick() is None:
+                    self._new_vehicle.clear()
+                    await self._new_vehicle.wait()
+        except TimeoutError as exc:
+            which = f"sysid {sysid}" if sysid is not None else "a vehicle"
+            raise LinkTimeout(f"{self.url}: no HEARTBEAT from {which} in {timeout_s} s") from exc
+        found = pick()
+        assert found is not None
+        return found
+
+    async def vehicle(
+        self,
+        sysid: int | None = None,
+        *,
+        timeout_s: float = 10.0,
+        uav_id: int | None = None,
+        config: VehicleConfig | None = None,
+        profile: AutopilotProfile | None = None,
+    ) -> MavlinkVehicle:
+        """A :class:`MavlinkVehicle` for ``sysid`` (None: the first unclaimed one heard).
+
+        Waits up to ``timeout_s`` for its HEARTBEAT. Enter it (``async with``) to use it.
+        """
+        found = await self.wait_sysid(sysid, timeout_s=timeout_s)
+        return MavlinkVehicle(self, sysid=found, uav_id=uav_id, config=config, profile=profile)
+
+    def _attach(self, sysid: int, handler: Callable[[Any], None]) -> None:
+        if sysid in self._handlers:
+            raise LinkError(f"{self.url}: sysid {sysid} already has a MavlinkVehicle")
+        self._handlers[sysid] = handler
+        self._claimed.add(sysid)
+
+    def _detach(self, sysid: int) -> None:
+        self._handlers.pop(sysid, None)
+        self._claimed.discard(sysid)
+
+    # ------------------------------------------------------------------ receive
+
+    def _feed(self, data: bytes, addr: tuple[str, int] | None, *, datagram: bool) -> None:
+        parser = self._parser
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input even when robust
+            msgs = []
+            self.rx_bad += 1
+        if datagram and parser.buf_len():  # a datagram holds whole frames: drop a torn one
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        for msg in msgs:
+            msg_id = msg.get_msgId()
+            if msg_id < 0:
+                self.rx_bad += 1
+                continue
+            self.rx_frames += 1
+            try:
+                self._route(msg, msg_id, addr)
+            except Exception:  # a message that breaks a handler must not stop the link
+                log.exception("%s: error handling %s", self.url, msg.get_type())
+
+    def _route(self, msg: Any, msg_id: int, addr: tuple[str, int] | None) -> None:
+        sysid = msg.get_srcSystem()
+        if sysid == self.config.source_system or sysid == 0:
+            return
+        seen = self._seen.get(sysid)
+        if seen is not None and addr is not None:
+            seen.addr = addr
+        if (
+            seen is None
+            and msg_id == MSG_HEARTBEAT
+            and msg.type != MAV_TYPE_GCS
+            and msg.autopilot != MAV_AUTOPILOT_INVALID
+        ):
+            self._seen[sysid] = _Seen(msg.get_srcComponent(), msg.autopilot, msg.type, addr)
+            self._new_vehicle.set()
+        handler = self._handlers.get(sysid)
+        if handler is not None:
+            handler(msg)
+
+    # ------------------------------------------------------------------ send
+
+    def send(self, msg: Any, sysid: int | None = None) -> None:
+        """Encode and send ``msg`` (a pymavlink message built with ``self.mav``).
+
+        With ``udpin``, a message for ``sysid`` goes to the address that sysid speaks
+        from; a broadcast (``sysid=None``) goes to every address heard.
+        """
+        t = self._transport
+        if t is None or t.is_closing():
+            return
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.tx_frames += 1
+        if self._scheme == "tcp":
+            t.write(buf)  # type: ignore[attr-defined]
+        elif self._scheme == "udpout":
+            t.sendto(buf)  # type: ignore[attr-defined]
+        else:
+            if sysid is not None:
+                seen = self._seen.get(sysid)
+                addrs = {seen.addr} if seen is not None and seen.addr is not None else set()
+            else:
+                addrs = {s.addr for s in self._seen.values() if s.addr is not None}
+            for addr in addrs:
+                t.sendto(buf, addr)  # type: ignore[attr-defined]
+
+
+# ---------------------------------------------------------------------------- the vehicle
+
+
+class _VehicleTime:
+    """time_boot_ms (uint32, wraps every 49.7 days) -> monotonic seconds."""
+
+    __slots__ = ("_last_raw", "_offset_ms")
+
+    def __init__(self) -> None:
+        self._last_raw: int | None = None
+        self._offset_ms = 0
+
+    def seconds(self, raw_ms: int) -> float:
+        """Vehicle seconds of ``raw_ms``; an older stamp maps below the latest one."""
+        last = self._last_raw
+        if last is None:
+            self._last_raw = raw_ms
+            return raw_ms / 1000.0
+        d = raw_ms - last
+        offset = self._offset_ms
+        if d < -(2**31):  # wrapped forward
+            self._offset_ms += 2**32
+            offset = self._offset_ms
+            self._last_raw = raw_ms
+        elif d > 2**31:  # a straggler from before the wrap
+            offset -= 2**32
+        elif d > 0:
+            self._last_raw = raw_ms
+        return (raw_ms + offset) / 1000.0
+
+    @property
+    def latest_s(self) -> float | None:
+        """The newest vehicle time seen."""
+        return None if self._last_raw is None else (self._last_raw + self._offset_ms) / 1000.0
+
+
+def _name(raw: Any) -> str:
+    if isinstance(raw, bytes | bytearray):
+        raw = raw.decode("ascii", errors="replace")
+    return str(raw).split("\x00", 1)[0]
+
+
+class MavlinkVehicle:
+    """One vehicle on a :class:`MavlinkLink`, a :class:`~fleet_controller.vehicles.Vehicle`.
+
+    Parameters
+    ----------
+    link : MavlinkLink
+        An open link that has heard (or will hear) the vehicle.
+    sysid : int or None
+        Its system id; None takes the first vehicle on the link nobody claimed yet.
+    uav_id : int or None
+        The fleet's id for it (default: the system id).
+    config : VehicleConfig
+        Retries, timeouts, stream rates.
+    profile : AutopilotProfile or None
+        Force a profile instead of choosing it from HEARTBEAT.autopilot.
+    """
+
+    def __init__(
+        self,
+        link: MavlinkLink,
+        *,
+        sysid: int | None = None,
+        uav_id: int | None = None,
+        config: VehicleConfig | None = None,
+        profile: AutopilotProfile | None = None,
+    ) -> None:
+        self.link = link
+        self.sysid = sysid
+        self.compid = 1
+        self._uav_id = uav_id
+        self.config = config if config is not None else VehicleConfig()
+        self._profile = profile
+        self._owns_link = False
+        self._clock = _VehicleTime()
+        self._battery: BatterySample | None = None
+        self._position: PositionSample | None = None
+        self._home: tuple[float, float, float] | None = None
+        self._armed = False
+        self._custom_mode: int | None = None
+        self._system_status = 0
+        self._landed = LandedState.UNKNOWN
+        self._connected = False
+        self._last_heartbeat_s = -math.inf
+        self._status: VehicleStatus | None = None
+        self._battery_status: Any = None
+        self._sys_status: Any = None
+        self._has_soc_value = False
+        self._gps_fix: int | None = None
+        self._ekf_flags: int | None = None
+        self._streamed: set[int] = set()  # readiness streams the vehicle agreed to send
+        self._param_ok: bool | None = None  # does it have SIM_PAYLOAD_KG?
+        self._had_heartbeat = False
+        self._streams_done = asyncio.Event()
+        self._reconnected = asyncio.Event()
+        self._updated = asyncio.Event()
+        self._pending: dict[int, asyncio.Future[int]] = {}
+        self._cmd_locks: dict[int, asyncio.Lock] = {}
+        self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
+        self._battery_out: SampleFanout[BatterySample] = SampleFanout()
+        self._position_out: SampleFanout[PositionSample] = SampleFanout()
+        self._status_out: SampleFanout[VehicleStatus] = SampleFanout()
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._entered = False
+        self._closed = False
+
+    @classmethod
+    def from_url(
+        cls,
+        url: str,
+        *,
+        sysid: int | None = None,
+        uav_id: int | None = None,
+        config: VehicleConfig | None = None,
+        link_config: LinkConfig | None = None,
+        profile: AutopilotProfile | None = None,
+    ) -> MavlinkVehicle:
+        """A vehicle that owns its own link to ``url`` (opened on enter, closed on exit)."""
+        vehicle = cls(
+            MavlinkLink(url, link_config),
+            sysid=sysid,
+            uav_id=uav_id,
+            config=config,
+            profile=profile,
+        )
+        vehicle._owns_link = True
+        return vehicle
+
+    def __repr__(self) -> str:
+        return f"MavlinkVehicle(sysid={self.sysid}, autopilot={self.autopilot!r}, {self.link.url})"
+
+    # ------------------------------------------------------------------ identity
+
+    @property
+    def uav_id(self) -> int:
+        """The fleet's id for this vehicle (default: its system id)."""
+        if self._uav_id is not None:
+            return self._uav_id
+        return self.sysid if self.sysid is not None else -1
+
+    @property
+    def autopilot(self) -> str:
+        """``"px4"`` or ``"ardupilot"`` (``"unknown"`` before the first HEARTBEAT)."""
+        return self._profile.name if self._profile is not None else "unknown"
+
+    @property
+    def profile(self) -> AutopilotProfile:
+        """The autopilot profile in use."""
+        if self._profile is None:
+            raise LinkError("no HEARTBEAT yet: enter the vehicle first")
+        return self._profile
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> MavlinkVehicle:
+        if self._entered:
+            raise RuntimeError("a MavlinkVehicle can be entered only once")
+        self._entered = True
+        if self._owns_link:
+            await self.link.__aenter__()
+        try:
+            await self._start()
+        except BaseException:
+            if self._owns_link:
+                await self.link.__aexit__(None, None, None)
+            raise
+        return self
+
+    async def _start(self) -> None:
+        c = self.config
+        self.sysid = await self.link.wait_sysid(self.sysid, timeout_s=c.connect_timeout_s)
+        seen = self.link.seen(self.sysid)
+        assert seen is not None
+        self.compid, mav_autopilot = seen
+        if self._profile is None:
+            self._profile = profile_for(mav_autopilot)
+            if self._profile is None:
+                raise LinkError(
+                    f"sysid {self.sysid}: autopilot {mav_autopilot} is not supported "
+                    f"(known: {sorted(PROFILES)}); pass profile= to force one"
+                )
+        self.link._attach(self.sysid, self._on_message)
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        name = f"mavlink[{self.sysid}]"
+        self._tasks = [
+            self._tg.create_task(self._watchdog(), name=f"{name}.watchdog"),
+            self._tg.create_task(self._home_loop(), name=f"{name}.home"),
+        ]
+        if c.request_streams:
+            self._tasks.append(self._tg.create_task(self._stream_loop(), name=f"{name}.streams"))
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self._closed = True
+        if self.sysid is not None:
+            self.link._detach(self.sysid)
+        for fanout in (self._battery_out, self._position_out, self._status_out):
+            fanout.close()
+        closed = LinkError(f"sysid {self.sysid}: vehicle closed")
+        for fut in self._pending.values():
+            if not fut.done():
+                fut.set_exception(closed)
+        for futs in self._param_waiters.values():
+            for pfut in futs:
+                if not pfut.done():
+                    pfut.set_exception(closed)
+        for task in self._tasks:
+            task.cancel()
+        exc_type = exc_info[0] if exc_info else None
+        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
+        try:
+            if self._tg is not None:
+                await self._tg.__aexit__(*passed)  # type: ignore[arg-type]
+        finally:
+            self._tg = None
+            if self._owns_link:
+                await self.link.__aexit__(*passed)
+
+    # ------------------------------------------------------------------ telemetry (public)
+
+    @property
+    def home(self) -> tuple[float, float, float]:
+        """``(lat_deg, lon_deg, alt_amsl_m)`` from HOME_POSITION (after :meth:`wait_ready`)."""
+        if self._home is None:
+            raise LinkError(f"sysid {self.sysid}: home position not known yet (wait_ready)")
+        return self._home
+
+    @property
+    def battery(self) -> BatterySample | None:
+        """The latest battery sample."""
+        return self._battery
+
+    @property
+    def position(self) -> PositionSample | None:
+        """The latest position sample."""
+        return self._position
+
+    @property
+    def status(self) -> VehicleStatus:
+        """Armed, mode, landed state, link health (from HEARTBEAT and EXTENDED_SYS_STATE)."""
+        return self._make_status()
+
+    def battery_samples(self) -> AsyncIterator[BatterySample]:
+        """Every new battery sample (strictly increasing ``time_s``) until the vehicle closes."""
+        return self._battery_out.subscribe()
+
+    def position_samples(self) -> AsyncIterator[PositionSample]:
+        """Every new position sample (strictly increasing ``time_s``) until the vehicle closes."""
+        return self._position_out.subscribe()
+
+    def status_updates(self) -> AsyncIterator[VehicleStatus]:
+        """Every change of :attr:`status` (e.g. ``connected`` dropping) until closed.
+
+        An extension of the Vehicle protocol (proposed for it).
+        """
+        return self._status_out.subscribe()
+
+    def _make_status(self) -> VehicleStatus:
+        p = self._profile
+        mode = (
+            "unknown" if p is None or self._custom_mode is None else p.mode_name(self._custom_mode)
+        )
+        return VehicleStatus(
+            armed=self._armed,
+            mode=mode,
+            landed=self._landed,
+            connected=self._connected,
+            emergency=self._system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY),
+        )
+
+    def _status_changed(self) -> None:
+        status = self._make_status()
+        if status != self._status:
+            self._status = status
+            self._status_out.publish(status)
+
+    # ------------------------------------------------------------------ receive
+
+    def _on_message(self, msg: Any) -> None:
+        msg_id = msg.get_msgId()
+        comp = msg.get_srcComponent()
+        if msg_id == MSG_HEARTBEAT:
+            if comp == self.compid:
+                self._on_heartbeat(msg)
+            return
+        if comp != self.compid:
+            return
+        handler = _HANDLERS.get(msg_id)
+        if handler is not None:
+            handler(self, msg)
+            self._updated.set()
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        self._last_heartbeat_s = time.monotonic()
+        self._armed = bool(msg.base_mode & 128)
+        self._custom_mode = int(msg.custom_mode)
+        self._system_status = int(msg.system_status)
+        if not self._connected:
+            if self._had_heartbeat:
+                log.info("sysid %s: heartbeats resumed", self.sysid)
+                self._reconnected.set()
+            self._connected = True
+            self._had_heartbeat = True
+        self._status_changed()
+        self._updated.set()
+
+    def _on_ack(self, msg: Any) -> None:
+        me = self.link.config
+        if getattr(msg, "target_system", 0) not in (0, me.source_system):
+            return
+        if getattr(msg, "target_component", 0) not in (0, me.source_component):
+            return
+        fut = self._pending.get(msg.command)
+        if fut is None or fut.done() or msg.result == MAV_RESULT_IN_PROGRESS:
+            return  # a duplicate, late or progress ACK: harmless
+        fut.set_result(int(msg.result))
+
+    def _on_position(self, msg: Any) -> None:
+        t = self._clock.seconds(msg.time_boot_ms)
+        if self._position is not None and t <= self._position.time_s:
+            return  # out of order: never go back in time
+        self._position = PositionSample(
+            lat_deg=msg.lat * 1e-7,
+            lon_deg=msg.lon * 1e-7,
+            alt_amsl_m=msg.alt / 1000.0,
+            relative_alt_m=msg.relative_alt / 1000.0,
+            time_s=t,
+            ground_speed_m_s=math.hypot(msg.vx, msg.vy) / 100.0,
+        )
+        self._position_out.publish(self._position)
+
+    def _electrical(self) -> tuple[float, float]:
+        bs, ss = self._battery_status, self._sys_status
+        if bs is not None:
+            cells = [v for v in bs.voltages if v != 65535]
+            volts = sum(cells) / 1000.0 if cells else math.nan
+            amps = bs.current_battery / 100.0 if bs.current_battery >= 0 else math.nan
+            return volts, amps
+        if ss is not None:
+            volts = ss.voltage_battery / 1000.0 if ss.voltage_battery != 65535 else math.nan
+            amps = ss.current_battery / 100.0 if ss.current_battery >= 0 else math.nan
+            return volts, amps
+        return math.nan, math.nan
+
+    def _publish_battery(self, soc_percent: float, t: float) -> None:
+        if self._battery is not None and t <= self._battery.time_s:
+            return
+        volts, amps = self._electrical()
+        self._battery = BatterySample(
+            soc_percent=soc_percent, time_s=t, voltage_v=volts, current_a=amps
+        )
+        self._battery_out.publish(self._battery)
+
+    def _estimated_time_s(self) -> float | None:
+        latest = self._clock.latest_s
+        if latest is None:
+            return None
+        if self._battery is not None and latest <= self._battery.time_s:
+            return None  # no newer vehicle time yet: wait for one
+        return latest
+
+    def _on_battery_status(self, msg: Any) -> None:
+        self._battery_status = msg
+        if not self._has_soc_value and msg.battery_remaining >= 0:
+            t = self._estimated_time_s()
+            if t is not None:
+                self._publish_battery(float(msg.battery_remaining), t)
+
+    def _on_sys_status(self, msg: Any) -> None:
+        self._sys_status = msg
+        if (
+            self._battery_status is None
+            and not self._has_soc_value
+            and msg.battery_remaining >= 0
+            and (t := self._estimated_time_s()) is not None
+        ):
+            self._publish_battery(float(msg.battery_remaining), t)
+
+    def _on_named_value(self, msg: Any) -> None:
+        t = self._clock.seconds(msg.time_boot_ms)
+        if _name(msg.name) == "BATT_SOC":
+            self._has_soc_value = True
+            self._publish_battery(float(msg.value), t)
+
+    def _on_system_time(self, msg: Any) -> None:
+        self._clock.seconds(msg.time_boot_ms)
+
+    def _on_extended_sys_state(self, msg: Any) -> None:
+        landed = _LANDED.get(msg.landed_state)
+        if landed is not None:
+            self._landed = landed
+            self._status_changed()
+
+    def _on_home(self, msg: Any) -> None:
+        self._home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude / 1000.0)
+
+    def _on_gps(self, msg: Any) -> None:
+        self._gps_fix = int(msg.fix_type)
+
+    def _on_ekf(self, msg: Any) -> None:
+        self._ekf_flags = int(msg.flags)
+
+    def _on_param(self, msg: Any) -> None:
+        name = _name(msg.param_id)
+        for fut in self._param_waiters.pop(name, []):
+            if not fut.done():
+                fut.set_result(float(msg.param_value))
+
+    def _on_statustext(self, msg: Any) -> None:
+        log.info("sysid %s: %s", self.sysid, _name(msg.text))
+
+    # ------------------------------------------------------------------ background tasks
+
+    async def _watchdog(self) -> None:
+        timeout = self.config.heartbeat_timeout_s
+        while True:
+            await asyncio.sleep(min(0.1, timeout / 4))
+            if self._connected and time.monotonic() - self._last_heartbeat_s > timeout:
+                log.warning("sysid %s: no HEARTBEAT for %.1f s", self.sysid, timeout)
+                self._connected = False
+                self._status_changed()
+                self._updated.set()
+
+    async def _home_loop(self) -> None:
+        while self._home is None:
+            with contextlib.suppress(LinkError):
+                await self._command(CMD_REQUEST_MESSAGE, MSG_HOME_POSITION, tries=1)
+            try:
+                async with asyncio.timeout(self.config.home_request_period_s):
+                    while self._home is None:
+                        self._updated.clear()
+                        await self._updated.wait()
+            except TimeoutError:
+                pass
+
+    def _stream_requests(self) -> Iterator[tuple[int, float]]:
+        c = self.config
+        for kind, rate in (
+            ("position", c.position_rate_hz),
+            ("battery", c.battery_rate_hz),
+            ("status", c.status_rate_hz),
+            ("system_time", c.status_rate_hz),
+        ):
+            if rate > 0:
+                for msg_id in TELEMETRY_KINDS[kind]:
+                    yield msg_id, rate
+        for msg_id in self.profile.readiness_streams:
+            yield msg_id, 1.0
+
+    async def _stream_loop(self) -> None:
+        while True:
+            unsupported = 0
+            for msg_id, rate in self._stream_requests():
+                try:
+                    await self._set_interval(msg_id, rate)
+                    if msg_id in self.profile.readiness_streams:
+                        self._streamed.add(msg_id)
+                except CommandRejected as exc:
+                    log.debug("sysid %s: no stream of message %d: %s", self.sysid, msg_id, exc)
+                    unsupported += exc.result == 3  # type: ignore[attr-defined]
+                except LinkTimeout as exc:
+                    log.warning("sysid %s: stream request timed out: %s", self.sysid, exc)
+            if unsupported and self._position is None:
+                # SET_MESSAGE_INTERVAL unknown (old firmware): the legacy stream request
+                rate = max(1, round(self.config.position_rate_hz))
+                self.link.send(
+                    self.link.mav.request_data_stream_encode(self.sysid, self.compid, 0, rate, 1),
+                    self.sysid,
+                )
+            self._streams_done.set()
+            self._updated.set()
+            self._reconnected.clear()
+            await self._reconnected.wait()  # a rebooted vehicle forgets its stream rates
+
+    async def _set_interval(self, msg_id: int, rate_hz: float) -> None:
+        interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
+        await self._command(CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
+
+    # ------------------------------------------------------------------ readiness
+
+    def _not_ready(self) -> list[str]:
+        missing = []
+        if self.config.request_streams and not self._streams_done.is_set():
+            missing.append("stream requests")
+        if not self._connected:
+            missing.append("heartbeat")
+        if self._home is None:
+            missing.append("home position")
+        if self._position is None:
+            missing.append("position")
+        if self._battery is None:
+            missing.append("battery")
+        ss = self._sys_status
+        prearm = MAV_SYS_STATUS_PREARM_CHECK
+        if (
+            ss is not None
+            and ss.onboard_control_sensors_present & prearm
+            and not ss.onboard_control_sensors_health & prearm
+        ):
+            missing.append("pre-arm checks")
+        if 24 in self._streamed and (self._gps_fix is None or self._gps_fix < 3):
+            missing.append("GPS 3D fix")
+        if 193 in self._streamed:
+            flags = self._ekf_flags or 0
+            good = EKF_POS_HORIZ_ABS | EKF_PRED_POS_HORIZ_ABS
+            if flags & good != good or flags & EKF_CONST_POS_MODE:
+                missing.append("EKF position estimate")
+        return missing
+
+    async def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """Heartbeat, home position, position and battery samples, pre-arm checks passed.
+
+        For ArduPilot also a GPS 3D fix and a good EKF horizontal position when the
+        vehicle streams GPS_RAW_INT / EKF_STATUS_REPORT. Raises LinkTimeout naming what
+        is still missing.
+        """
+        self._ensure_open()
+        try:
+            async with asyncio.timeout(timeout_s):
+                while self._not_ready():
+                    self._updated.clear()
+                    await self._updated.wait()
+        except TimeoutError as exc:
+            raise LinkTimeout(
+                f"sysid {self.sysid} not ready after {timeout_s} s: missing "
+                + ", ".join(self._not_ready())
+            ) from exc
+
+    # ------------------------------------------------------------------ the command protocol
+
+    def _ensure_open(self) -> None:
+        if self._tg is None or self._closed:
+            raise LinkError(f"vehicle {self.sysid} is not open (use 'async with')")
+
+    async def _command(
+        self,
+        command: int,
+        *params: float,
+        frame: int | None = None,
+        xyz: tuple[int, int, float] | None = None,
+        tries: int | None = None,
+    ) -> None:
+        """Send COMMAND_LONG (or COMMAND_INT with ``frame``/``xyz``) until an ACK.
+
+        ACCEPTED returns; any other final result raises CommandRejected (with
+        ``.command`` and ``.result``); no ACK after the tries raises LinkTimeout.
+        """
+        self._ensure_open()
+        p = [float(x) for x in params] + [self.profile.unset_param] * (7 - len(params))
+        n_tries = self.config.command_tries if tries is None else tries
+        lock = self._cmd_locks.setdefault(command, asyncio.Lock())
+        async with lock:
+            fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+            self._pending[command] = fut
+            try:
+                for attempt in range(n_tries):
+                    self.link.send(self._encode(command, p, frame, xyz, attempt), self.sysid)
+                    done, _ = await asyncio.wait({fut}, timeout=self.config.command_timeout_s)
+                    if done:
+                        break
+            finally:
+                if self._pending.get(command) is fut:
+                    del self._pending[command]
+                if not fut.done():
+                    fut.cancel()
+        name = COMMAND_NAMES.get(command, str(command))
+        if fut.cancelled():
+            raise LinkTimeout(
+                f"sysid {self.sysid}: no COMMAND_ACK for {name} ({command}) after {n_tries} tries"
+            )
+        result = fut.result()  # raises LinkError if the vehicle was closed meanwhile
+        if result != 0:
+            raise command_rejected(f"sysid {self.sysid}: {name} ({command})", command, result)
+
+    def _encode(
+        self,
+        command: int,
+        p: list[float],
+        frame: int | None,
+        xyz: tuple[int, int, float] | None,
+        attempt: int,
+    ) -> Any:
+        mav = self.link.mav
+        assert self.sysid is not None
+        if frame is None or xyz is None:
+            return mav.command_long_encode(self.sysid, self.compid, command, min(attempt, 255), *p)
+        x, y, z = xyz
+        return mav.command_int_encode(
+            self.sysid, self.compid, frame, command, 0, 0, p[0], p[1], p[2], p[3], x, y, z
+        )
+
+    async def _param_set(self, name: str, value: float) -> float | None:
+        """PARAM_SET until the PARAM_VALUE echo; its value, None if none came."""
+        self._ensure_open()
+        assert self.sysid is not None
+        loop = asyncio.get_running_loop()
+        for _ in range(self.config.command_tries):
+            fut: asyncio.Future[float] = loop.create_future()
+            self._param_waiters.setdefault(name, []).append(fut)
+            msg = self.link.mav.param_set_encode(
+                self.sysid, self.compid, name.encode(), value, MAV_PARAM_TYPE_REAL32
+            )
+            self.link.send(msg, self.sysid)
+            done, _ = await asyncio.wait({fut}, timeout=self.config.command_timeout_s)
+            if done:
+                return fut.result()
+            fut.cancel()
+            waiters = self._param_waiters.get(name, [])
+            if fut in waiters:
+                waiters.remove(fut)
+            if not waiters:
+                self._param_waiters.pop(name, None)
+        return None
+
+    # ------------------------------------------------------------------ Vehicle commands
+
+    async def set_mode(self, name: str) -> None:
+        """DO_SET_MODE to mode ``name`` of the profile (e.g. ``"GUIDED"``, ``"AUTO.LOITER"``)."""
+        if name not in self.profile.modes:
+            raise ValueError(f"{self.autopilot} has no mode {name!r}")
+        await self._command(CMD_DO_SET_MODE, *self.profile.set_mode_params(name, armed=self._armed))
+
+    async def _guided_first(self) -> None:
+        guided = self.profile.guided_mode
+        if guided is not None and self.status.mode != guided:
+            await self.set_mode(guided)
+
+    def _assume(self, *, armed: bool | None = None, landed: LandedState | None = None) -> None:
+        """Reflect an ACCEPTED command at once; the next HEARTBEAT / EXTENDED_SYS_STATE
+        (sent after the ACK) confirms or corrects it."""
+        if armed is not None:
+            self._armed = armed
+        if landed is not None:
+            self._landed = landed
+        self._status_changed()
+
+    async def arm(self) -> None:
+        """Arm (ArduPilot: DO_SET_MODE GUIDED first)."""
+        await self._guided_first()
+        await self._command(CMD_COMPONENT_ARM_DISARM, 1.0)
+        self._assume(armed=True)
+
+    async def disarm(self) -> None:
+        """Disarm (on the ground)."""
+        await self._command(CMD_COMPONENT_ARM_DISARM, 0.0)
+
+    async def takeoff(self, relative_alt_m: float) -> None:
+        """NAV_TAKEOFF to ``relative_alt_m`` above home, per the profile's convention."""
+        if not (math.isfinite(relative_alt_m) and relative_alt_m > 0):
+            raise ValueError(f"relative_alt_m must be finite and > 0, got {relative_alt_m!r}")
+        await self._guided_first()
+        p7 = self.profile.takeoff_param7(self.home[2], relative_alt_m)
+        u = self.profile.unset_param
+        await self._command(CMD_NAV_TAKEOFF, u, u, u, u, u, u, p7)
+        if self._landed in (LandedState.ON_GROUND, LandedState.UNKNOWN):
+            self._assume(landed=LandedState.TAKEOFF)
+
+    async def goto(self, lat_deg: float, lon_deg: float, relative_alt_m: float) -> None:
+        """COMMAND_INT DO_REPOSITION, frame GLOBAL (AMSL = home + relative), CHANGE_MODE."""
+        if not (-90 <= lat_deg <= 90 and -180 <= lon_deg <= 180 and math.isfinite(relative_alt_m)):
+            raise ValueError(f"bad target {(lat_deg, lon_deg, relative_alt_m)!r}")
+        amsl = self.home[2] + relative_alt_m
+        xyz = (round(lat_deg * 1e7), round(lon_deg * 1e7), amsl)
+        await self._command(
+            CMD_DO_REPOSITION, -1.0, 1.0, 0.0, math.nan, frame=MAV_FRAME_GLOBAL, xyz=xyz
+        )
+
+    async def return_to_launch(self) -> None:
+        """NAV_RETURN_TO_LAUNCH: fly home, land, disarm."""
+        await self._command(CMD_NAV_RETURN_TO_LAUNCH)
+
+    async def land(self) -> None:
+        """NAV_LAND where it is."""
+        await self._command(CMD_NAV_LAND)
+
+    async def release_payload(self) -> None:
+        """MAV_CMD_DO_GRIPPER, gripper 1, GRIPPER_ACTION_RELEASE."""
+        await self._command(CMD_DO_GRIPPER, 1.0, 0.0)
+
+    async def load_payload(self, mass_kg: float) -> None:
+        """Set ``SIM_PAYLOAD_KG`` (PARAM_SET, waits for the PARAM_VALUE echo).
+
+        A vehicle without that parameter (real hardware) is skipped with a warning; a
+        vehicle that echoes another value raises CommandRejected; no echo while the
+        vehicle's heartbeats have stopped raises LinkTimeout.
+        """
+        if not (math.isfinite(mass_kg) and mass_kg >= 0):
+            raise ValueError(f"mass_kg must be finite and >= 0, got {mass_kg!r}")
+        if self._param_ok is False:
+            return
+        echoed = await self._param_set(_PAYLOAD_PARAM, float(mass_kg))
+        if echoed is None:
+            if not self._connected:
+                raise LinkTimeout(f"sysid {self.sysid}: no PARAM_VALUE for {_PAYLOAD_PARAM}")
+            log.warning(
+                "sysid %s has no %s parameter: payload not simulated", self.sysid, _PAYLOAD_PARAM
+            )
+            self._param_ok = False
+            return
+        self._param_ok = True
+        if not math.isclose(echoed, mass_kg, rel_tol=1e-6, abs_tol=1e-6):
+            raise command_rejected(
+                f"sysid {self.sysid}: {_PAYLOAD_PARAM} stayed {echoed} (asked {mass_kg})", None, 4
+            )
+
+    async def set_telemetry_rate(self, kind: str, rate_hz: float) -> None:
+        """SET_MESSAGE_INTERVAL for ``kind`` (``battery``, ``position``, ``status``,
+        ``system_time``) at ``rate_hz`` wall clock (0 stops the stream)."""
+        if kind not in TELEMETRY_KINDS:
+            raise ValueError(f"kind must be one of {sorted(TELEMETRY_KINDS)}, got {kind!r}")
+        if not (math.isfinite(rate_hz) and rate_hz >= 0):
+            raise ValueError(f"rate_hz must be finite and >= 0, got {rate_hz!r}")
+        first, *rest = TELEMETRY_KINDS[kind]
+        await self._set_interval(first, rate_hz)
+        for msg_id in rest:  # companions (BATT_SOC) are best effort
+            with contextlib.suppress(CommandRejected):
+                await self._set_interval(msg_id, rate_hz)
+
+
+_HANDLERS: dict[int, Callable[[MavlinkVehicle, Any], None]] = {
+    77: MavlinkVehicle._on_ack,
+    MSG_GLOBAL_POSITION_INT: MavlinkVehicle._on_position,
+    MSG_BATTERY_STATUS: MavlinkVehicle._on_battery_status,
+    MSG_SYS_STATUS: MavlinkVehicle._on_sys_status,
+    MSG_NAMED_VALUE_FLOAT: MavlinkVehicle._on_named_value,
+    MSG_SYSTEM_TIME: MavlinkVehicle._on_system_time,
+    MSG_EXTENDED_SYS_STATE: MavlinkVehicle._on_extended_sys_state,
+    MSG_HOME_POSITION: MavlinkVehicle._on_home,
+    24: MavlinkVehicle._on_gps,
+    193: MavlinkVehicle._on_ekf,
+    22: MavlinkVehicle._on_param,
+    253: MavlinkVehicle._on_statustext,
+}
