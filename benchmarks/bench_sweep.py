@@ -27,16 +27,10 @@ from collections import defaultdict
 from pathlib import Path
 
 from fleet_controller.config import SimConfig
-from fleet_controller.sweep import SweepSpec, load_records, run_sweep
+from fleet_controller.sweep import PAPER_STRATEGIES, PAPER_TAUS, SweepSpec, load_records, run_sweep
 
-TAUS = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
-STRATEGIES = (
-    "least-confident",
-    "most-confident",
-    "random",
-    *(f"threshold-{n}" for n in (50, 60, 70, 80, 90, 100)),
-    "reservation",
-)
+TAUS = PAPER_TAUS
+STRATEGIES = PAPER_STRATEGIES
 FULL_RUNS = 20
 BUDGET_S = 30 * 60
 

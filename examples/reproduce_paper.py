@@ -23,16 +23,10 @@ from collections.abc import Sequence
 
 from fleet_controller.config import SimConfig
 from fleet_controller.report import build_report
-from fleet_controller.sweep import SweepSpec, run_sweep
+from fleet_controller.sweep import PAPER_STRATEGIES, PAPER_TAUS, SweepSpec, run_sweep
 
-TAUS = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
-STRATEGIES = (
-    "least-confident",
-    "most-confident",
-    "random",
-    *(f"threshold-{n}" for n in (50, 60, 70, 80, 90, 100)),
-    "reservation",
-)
+TAUS = PAPER_TAUS
+STRATEGIES = PAPER_STRATEGIES
 FORECAST_SEED = 10_000
 
 

@@ -119,6 +119,28 @@ def _strategy_legend(ax: Any, strategies: Sequence[str], **kw: Any) -> None:
 Groups = Mapping[tuple[str, float], Sequence[Row]]  # (strategy, tau) -> runs
 
 
+def _finish(
+    ax: Any, xlabel: str, ylabel: str, title: str, strategies: Sequence[str], grid: str
+) -> None:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3, axis=grid, which="both")
+    _strategy_legend(ax, strategies, loc="best")
+
+
+_TAU_LABEL = "mean inter-arrival time τ (min)"
+
+
+def _tau_slots(groups: Groups, strategies: Sequence[str]) -> tuple[list[float], float]:
+    """The taus on the x axis (one group each) and the width of one strategy's slot."""
+    return sorted({tau for (s, tau) in groups if s in strategies}), 0.8 / len(strategies)
+
+
+def _slot_x(i: int, j: int, k: int, width: float) -> float:
+    return i + (j - (k - 1) / 2) * width
+
+
 def delivered_vs_time_figure(groups: Groups, strategies: Sequence[str], title: str) -> Figure:
     """Fig. 3a / 5a: delivered parcels vs median delivery time, one 2D box per condition."""
     fig = Figure(figsize=(7, 4.5))
@@ -141,25 +163,16 @@ def delivered_vs_time_figure(groups: Groups, strategies: Sequence[str], title: s
         lo, hi = min(all_x), max(all_x)
         ax.set_xlim(lo / 1.5, hi * 1.5)
     ax.autoscale_view()
-    ax.set_xlabel("median delivery time (min, log scale)")
-    ax.set_ylabel("delivered parcels")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3, which="both")
-    _strategy_legend(ax, strategies, loc="best")
+    xlabel = "median delivery time (min, log scale)"
+    _finish(ax, xlabel, "delivered parcels", title, strategies, "both")
     return fig
-
-
-def _taus(groups: Groups, strategies: Sequence[str]) -> list[float]:
-    return sorted({tau for (s, tau) in groups if s in strategies})
 
 
 def aborted_figure(groups: Groups, strategies: Sequence[str], title: str) -> Figure:
     """Fig. 3b / 5b: % aborted attempts per tau, a box per strategy."""
     fig = Figure(figsize=(7, 3.5))
     ax = fig.add_subplot()
-    taus = _taus(groups, strategies)
-    k = len(strategies)
-    width = 0.8 / k
+    taus, width = _tau_slots(groups, strategies)
     for j, s in enumerate(strategies):
         data, pos = [], []
         for i, tau in enumerate(taus):
@@ -167,7 +180,7 @@ def aborted_figure(groups: Groups, strategies: Sequence[str], title: str) -> Fig
             v = [x for x in v if not math.isnan(x)]
             if v:
                 data.append(v)
-                pos.append(i + (j - (k - 1) / 2) * width)
+                pos.append(_slot_x(i, j, len(strategies), width))
         if not data:
             continue
         bp = ax.boxplot(
@@ -182,11 +195,7 @@ def aborted_figure(groups: Groups, strategies: Sequence[str], title: str) -> Fig
             patch.set_facecolor(color(s))
             patch.set_alpha(0.6)
     ax.set_xticks(range(len(taus)), [f"{t:g}" for t in taus])
-    ax.set_xlabel("mean inter-arrival time τ (min)")
-    ax.set_ylabel("aborted attempts (%)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3, axis="y")
-    _strategy_legend(ax, strategies, loc="best")
+    _finish(ax, _TAU_LABEL, "aborted attempts (%)", title, strategies, "y")
     return fig
 
 
@@ -198,9 +207,7 @@ def backlog_figure(groups: Groups, strategies: Sequence[str], title: str) -> Fig
     """
     fig = Figure(figsize=(7, 3.8))
     ax = fig.add_subplot()
-    taus = _taus(groups, strategies)
-    k = len(strategies)
-    width = 0.8 / k
+    taus, width = _tau_slots(groups, strategies)
     n_weeks = 1
     for j, s in enumerate(strategies):
         for i, tau in enumerate(taus):
@@ -211,7 +218,7 @@ def backlog_figure(groups: Groups, strategies: Sequence[str], title: str) -> Fig
             seg = weeks.mean(axis=0)
             n_weeks = max(n_weeks, seg.size)
             bottom = 0.0
-            x = i + (j - (k - 1) / 2) * width
+            x = _slot_x(i, j, len(strategies), width)
             for w, h in enumerate(seg):
                 alpha = 0.25 + 0.75 * (w + 1) / seg.size
                 ax.bar(
@@ -226,11 +233,8 @@ def backlog_figure(groups: Groups, strategies: Sequence[str], title: str) -> Fig
                 )
                 bottom += h
     ax.set_xticks(range(len(taus)), [f"{t:g}" for t in taus])
-    ax.set_xlabel("mean inter-arrival time τ (min)")
-    ax.set_ylabel("cumulative backlog age (h)")
-    ax.set_title(f"{title}\n(segments: arrival week 1 light … {n_weeks} dark)", fontsize=9)
-    ax.grid(alpha=0.3, axis="y")
-    _strategy_legend(ax, strategies, loc="best")
+    title = f"{title}\n(segments: arrival week 1 light … {n_weeks} dark)"
+    _finish(ax, _TAU_LABEL, "cumulative backlog age (h)", title, strategies, "y")
     return fig
 
 

@@ -38,6 +38,8 @@ from fleet_controller.artefacts import FleetPolicies
 from fleet_controller.config import PRESETS, SimConfig
 
 __all__ = [
+    "PAPER_STRATEGIES",
+    "PAPER_TAUS",
     "SweepResult",
     "SweepSpec",
     "Trial",
@@ -51,6 +53,16 @@ __all__ = [
 
 Trial = ex.Trial
 load_records = rec.load_records
+
+#: The paper's grid (Sec. 5): inter-arrival times and the 10 strategies compared.
+PAPER_TAUS: tuple[float, ...] = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
+PAPER_STRATEGIES: tuple[str, ...] = (
+    "least-confident",
+    "most-confident",
+    "random",
+    *(f"threshold-{n}" for n in (50, 60, 70, 80, 90, 100)),
+    "reservation",
+)
 
 _HINTS = typing.get_type_hints(SimConfig)
 #: Fields a grid can range over: the scalar ones (``seed`` comes from ``--seed``/``--runs``).
