@@ -1,0 +1,334 @@
+"""The Bus conformance suite against both buses, and MQTT specifics against a real broker."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import random
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import aiomqtt
+import pytest
+
+from fleet_controller._exceptions import BusError, ConfigError
+from fleet_controller.bus import InProcessBus
+from fleet_controller.messages import (
+    Award,
+    Bid,
+    DeliveryReport,
+    Message,
+    OrderRequest,
+    TaskAnnouncement,
+)
+from fleet_controller.mqtt import Backoff, MqttBus, MqttUrl, parse_mqtt_url
+from fleet_controller.testing import check_bus
+
+if TYPE_CHECKING:
+    from conftest import Broker
+
+_WAIT_S = 30.0  # generous; only there so that a failure cannot hang the run
+
+
+async def _until(predicate: Callable[[], bool]) -> None:
+    """Wait for a condition the bus reaches by itself (polled; no timing is asserted)."""
+    async with asyncio.timeout(_WAIT_S):
+        while not predicate():
+            await asyncio.sleep(0.01)
+
+
+async def _take(sub: object, n: int) -> list:
+    got = []
+    async with asyncio.timeout(_WAIT_S):
+        async for msg in sub:  # type: ignore[attr-defined]
+            got.append(msg)
+            if len(got) == n:
+                break
+    return got
+
+
+def _orders(start: int, stop: int) -> list[OrderRequest]:
+    return [
+        OrderRequest(distance_m=1000.0 + i, mass_kg=1.0, request_id=f"o{i}")
+        for i in range(start, stop)
+    ]
+
+
+# -- the conformance suite --------------------------------------------------------------
+
+
+@pytest.mark.asyncio
+async def test_in_process_bus_conforms() -> None:
+    await check_bus(InProcessBus)
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_mqtt_bus_conforms(mqtt_broker: Broker) -> None:
+    await check_bus(lambda: MqttBus(mqtt_broker.url))
+
+
+class _DropsEveryTenth(InProcessBus):
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen = 0
+
+    async def publish(self, msg: Message) -> None:
+        self.seen += 1
+        if self.seen % 10:
+            await super().publish(msg)
+
+
+class _Corrupts(InProcessBus):
+    async def publish(self, msg: Message) -> None:
+        if isinstance(msg, Bid):
+            msg = dataclasses.replace(msg, soc_percent=50.0)
+        await super().publish(msg)
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("bus", [_DropsEveryTenth, _Corrupts])
+async def test_check_bus_catches_a_broken_bus(bus: type[InProcessBus]) -> None:
+    with pytest.raises(AssertionError, match="check_bus round_trip"):
+        await check_bus(bus, timeout_s=0.5)
+
+
+# -- URLs and configuration -------------------------------------------------------------
+
+
+def test_parse_mqtt_url() -> None:
+    assert parse_mqtt_url("mqtt://127.0.0.1") == MqttUrl(host="127.0.0.1")
+    assert parse_mqtt_url("mqtt://fc:p%40ss@broker.local:1884/depot/north") == MqttUrl(
+        host="broker.local", port=1884, username="fc", password="p@ss", prefix="depot/north"
+    )
+    assert parse_mqtt_url("mqtt://u@h:2000/").username == "u"
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "http://127.0.0.1:1883",
+        "mqtt://:1883",
+        "mqtt://h:99999",
+        "mqtt://h:abc",
+        "mqtt://h/fleet/#",
+        "mqtt://h/a//b",
+        "mqtt://h/p?x=1",
+    ],
+)
+def test_bad_mqtt_url_is_named(url: str) -> None:
+    with pytest.raises(ConfigError, match="MQTT URL"):
+        parse_mqtt_url(url)
+
+
+def test_bad_url_hides_the_password() -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_mqtt_url("ftp://fc:hunter2@h")
+    assert "hunter2" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"qos": 2}, "qos"),
+        ({"max_queued": 0}, "max_queued"),
+        ({"persistent_session": True}, "client_id"),
+        ({"port": 0}, "port"),
+        ({"connect_timeout_s": -1}, "connect_timeout_s"),
+    ],
+)
+def test_bad_config_is_named(kwargs: dict, name: str) -> None:
+    with pytest.raises(ConfigError, match=name):
+        MqttBus("127.0.0.1", **kwargs)
+
+
+def test_backoff_is_exponential_capped_and_jittered() -> None:
+    exact = Backoff(initial_s=0.5, max_s=3.0, factor=2.0, jitter=0.0)
+    rng = random.Random(1)
+    assert [exact.delay_s(n, rng) for n in range(6)] == [0.5, 1.0, 2.0, 3.0, 3.0, 3.0]
+    jittered = Backoff(initial_s=0.5, max_s=3.0, factor=2.0, jitter=0.5)
+    for n in range(200):
+        base = min(3.0, 0.5 * 2.0**n)
+        assert base / 2 <= jittered.delay_s(n, rng) <= base
+    with pytest.raises(ConfigError, match="max_s"):
+        Backoff(initial_s=2.0, max_s=1.0)
+    with pytest.raises(ConfigError, match="jitter"):
+        Backoff(jitter=1.5)
+
+
+# -- MQTT against a real broker ---------------------------------------------------------
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_undecodable_messages_are_skipped(mqtt_broker: Broker) -> None:
+    good = TaskAnnouncement(task_id=5, order_id=5, distance_m=5.0, mass_kg=0.5)
+    async with (
+        MqttBus(mqtt_broker.url) as bus,
+        bus.subscribe(TaskAnnouncement) as sub,
+        aiomqtt.Client(mqtt_broker.host, mqtt_broker.port) as raw,
+    ):
+        for payload in (
+            b"\xff not json",
+            b"[1, 2]",
+            b'{"type": "task", "task_id": 1}',
+            b'{"type": "task", "task_id": 1, "order_id": 1, "distance_m": -5, "mass_kg": 1}',
+            b'{"type": "bid", "task_id": 1, "uav_id": 2, "value": 0.5}',  # wrong topic
+            b'{"type": "nope"}',
+        ):
+            await raw.publish("fleet/fc/task", payload, qos=1)
+        await bus.publish(good)
+        assert await _take(sub, 1) == [good]
+        assert bus.stats.decode_errors == 6
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_per_uav_topics_on_the_wire(mqtt_broker: Broker) -> None:
+    async with (
+        MqttBus(f"{mqtt_broker.url}/depot") as bus,
+        aiomqtt.Client(mqtt_broker.host, mqtt_broker.port) as raw,
+    ):
+        await raw.subscribe("depot/uav/3/#", qos=1)
+        await raw.subscribe("depot/fc/award", qos=1)
+        await bus.publish(Bid(task_id=1, uav_id=4, value=0.1))
+        await bus.publish(Bid(task_id=1, uav_id=3, value=0.2))
+        await bus.publish(DeliveryReport(order_id=1, uav_id=3, outcome="delivered"))
+        await bus.publish(Award(task_id=1, order_id=1, uav_id=3))
+        got = []
+        async with asyncio.timeout(_WAIT_S):
+            async for m in raw.messages:
+                got.append(m.topic.value)
+                if len(got) == 3:
+                    break
+    assert got == ["depot/uav/3/bid", "depot/uav/3/report", "depot/fc/award"]
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_credentials(make_mqtt_broker: Callable[..., Broker]) -> None:
+    broker = make_mqtt_broker(users={"fc": "s3cret", "uav-1": "other"})
+    async with (
+        MqttBus(broker.url_for("fc", "s3cret")) as fc,
+        MqttBus(broker.url, username="uav-1", password="other") as uav,
+        fc.subscribe(Bid) as bids,
+    ):
+        await uav.publish(Bid(task_id=1, uav_id=1, value=0.5))
+        assert await _take(bids, 1) == [Bid(task_id=1, uav_id=1, value=0.5)]
+    with pytest.raises(BusError, match=r"refused the credentials of user 'fc'") as info:
+        async with MqttBus(broker.url_for("fc", "wrong")):
+            pass  # pragma: no cover
+    assert isinstance(info.value.__cause__, aiomqtt.MqttError)
+    assert "wrong" not in str(info.value)
+    with pytest.raises(BusError, match="refused the credentials of user None"):
+        async with MqttBus(broker.url):
+            pass  # pragma: no cover
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_unreachable_broker_is_a_bus_error(mqtt_broker: Broker) -> None:
+    mqtt_broker.stop()
+    bus = MqttBus(mqtt_broker.url, connect_timeout_s=0.5, backoff=Backoff(initial_s=0.05))
+    with pytest.raises(BusError, match=f"could not connect .*:{mqtt_broker.port}"):
+        async with bus:
+            pass  # pragma: no cover
+    assert bus.stats.connect_failures >= 1
+    with pytest.raises(BusError, match="not open"):
+        await bus.publish(Bid(task_id=1, uav_id=1, value=0.5))
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_reconnects_with_backoff_resubscribes_and_sends_its_queue(
+    mqtt_broker: Broker,
+) -> None:
+    backoff = Backoff(initial_s=0.02, max_s=0.08, factor=2.0, jitter=0.0)
+    bus = MqttBus(mqtt_broker.url, backoff=backoff, max_queued=5)
+    async with bus, bus.subscribe(OrderRequest) as sub:
+        await asyncio.to_thread(mqtt_broker.stop)
+        await _until(lambda: not bus.connected and bus.stats.connect_failures >= 4)
+        # exponential and capped (jitter 0): 0.02, 0.04, 0.08, 0.08, ...
+        delays = list(bus.stats.backoff_s)
+        assert delays[:4] == [0.02, 0.04, 0.08, 0.08]
+        queued = _orders(0, 5)
+        for msg in queued:
+            await bus.publish(msg)
+        with pytest.raises(BusError, match=r"outbox full.*max_queued=5"):
+            await bus.publish(_orders(5, 6)[0])
+        assert bus.queued == 5
+        await asyncio.to_thread(mqtt_broker.start)
+        await bus.wait_connected()
+        await bus.flush(timeout_s=_WAIT_S)
+        # the clean-session subscription was re-made by the bus after reconnecting
+        assert await _take(sub, 5) == queued
+    assert bus.stats.connects == 2
+    assert bus.stats.disconnects == 1
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+@pytest.mark.parametrize("broker_restarts", [False, True], ids=["fc-restart", "both-restart"])
+async def test_persistent_session_gets_what_was_published_while_away(
+    mqtt_broker: Broker, broker_restarts: bool
+) -> None:
+    if broker_restarts and not mqtt_broker.persistent:
+        pytest.skip(f"{mqtt_broker.kind} keeps no sessions across a restart")
+
+    async def fc() -> MqttBus:
+        return MqttBus(mqtt_broker.url, client_id="fc-main", persistent_session=True)
+
+    async with await fc() as bus, bus.subscribe(OrderRequest):
+        pass  # the FC subscribes once, then goes away
+    async with MqttBus(mqtt_broker.url) as submitter:
+        for msg in _orders(0, 20):
+            await submitter.publish(msg)
+        await submitter.flush(timeout_s=_WAIT_S)
+    if broker_restarts:
+        await asyncio.to_thread(mqtt_broker.restart)
+    async with await fc() as bus:
+        await _until(lambda: bus.stats.received == 20)  # before any subscription: held
+        async with bus.subscribe(OrderRequest) as sub:
+            assert await _take(sub, 20) == _orders(0, 20)
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_broker_restart_mid_stream_loses_nothing(mqtt_broker: Broker) -> None:
+    if not mqtt_broker.persistent:
+        pytest.skip(f"{mqtt_broker.kind} keeps no sessions across a restart")
+    backoff = Backoff(initial_s=0.02, max_s=0.2)
+    total = 300
+    want = {m.request_id for m in _orders(0, total)}
+    async with (
+        MqttBus(mqtt_broker.url, client_id="fc-restart", persistent_session=True) as fc,
+        MqttBus(mqtt_broker.url, backoff=backoff) as submitter,
+        fc.subscribe(OrderRequest) as sub,
+    ):
+        fc_backoff_check = fc.stats
+
+        async def publish_stream() -> None:
+            for i, msg in enumerate(_orders(0, total)):
+                if i == 100:
+                    await asyncio.to_thread(mqtt_broker.stop)
+                if i == 200:
+                    assert submitter.queued >= 100, "published while the broker was down"
+                    await asyncio.to_thread(mqtt_broker.start)
+                await submitter.publish(msg)
+                if i % 10 == 0:
+                    await asyncio.sleep(0)  # a stream, not one burst
+            await submitter.flush(timeout_s=_WAIT_S)
+
+        seen: list[str] = []
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(publish_stream(), name="test.publish_stream")
+            async with asyncio.timeout(_WAIT_S):
+                async for msg in sub:
+                    seen.append(msg.request_id)  # type: ignore[attr-defined]
+                    if set(seen) >= want:
+                        break
+    assert set(seen) == want
+    firsts = list(dict.fromkeys(seen))
+    assert firsts == sorted(firsts, key=lambda r: int(r[1:])), "per-publisher order"
+    assert submitter.stats.connects == 2
+    assert fc_backoff_check.connects == 2
