@@ -290,6 +290,8 @@ class _Seen:
     autopilot: int
     mav_type: int
     addr: tuple[str, int] | None
+    heartbeat: Any = None  # the latest HEARTBEAT of its autopilot component
+    heartbeat_s: float = -math.inf  # when it came (monotonic)
 
 
 class MavlinkLink:
@@ -431,10 +433,9 @@ class MavlinkLink:
         """System ids of the vehicles heard so far."""
         return sorted(self._seen)
 
-    def seen(self, sysid: int) -> tuple[int, int] | None:
-        """``(compid, autopilot)`` of vehicle ``sysid``'s first HEARTBEAT, None if unheard."""
-        s = self._seen.get(sysid)
-        return None if s is None else (s.compid, s.autopilot)
+    def seen(self, sysid: int) -> _Seen | None:
+        """What the link knows of vehicle ``sysid`` (None if unheard)."""
+        return self._seen.get(sysid)
 
     async def discover(self, n: int, *, timeout_s: float = 10.0) -> list[int]:
         """Wait until ``n`` vehicles have sent a HEARTBEAT; their sorted system ids."""
@@ -527,14 +528,14 @@ class MavlinkLink:
         seen = self._seen.get(sysid)
         if seen is not None and addr is not None:
             seen.addr = addr
-        if (
-            seen is None
-            and msg_id == MSG_HEARTBEAT
-            and msg.type != MAV_TYPE_GCS
-            and msg.autopilot != MAV_AUTOPILOT_INVALID
-        ):
-            self._seen[sysid] = _Seen(msg.get_srcComponent(), msg.autopilot, msg.type, addr)
-            self._new_vehicle.set()
+        if msg_id == MSG_HEARTBEAT:
+            if seen is None and msg.type != MAV_TYPE_GCS and msg.autopilot != MAV_AUTOPILOT_INVALID:
+                seen = self._seen[sysid] = _Seen(
+                    msg.get_srcComponent(), msg.autopilot, msg.type, addr
+                )
+                self._new_vehicle.set()
+            if seen is not None and msg.get_srcComponent() == seen.compid:
+                seen.heartbeat, seen.heartbeat_s = msg, time.monotonic()
         handler = self._handlers.get(sysid)
         if handler is not None:
             handler(msg)
@@ -742,7 +743,7 @@ class MavlinkVehicle:
         self.sysid = await self.link.wait_sysid(self.sysid, timeout_s=c.connect_timeout_s)
         seen = self.link.seen(self.sysid)
         assert seen is not None
-        self.compid, mav_autopilot = seen
+        self.compid, mav_autopilot = seen.compid, seen.autopilot
         if self._profile is None:
             self._profile = profile_for(mav_autopilot)
             if self._profile is None:
@@ -751,6 +752,8 @@ class MavlinkVehicle:
                     f"(known: {sorted(PROFILES)}); pass profile= to force one"
                 )
         self.link._attach(self.sysid, self._on_message)
+        if time.monotonic() - seen.heartbeat_s < c.heartbeat_timeout_s:
+            self._on_heartbeat(seen.heartbeat, seen.heartbeat_s)
         self._tg = asyncio.TaskGroup()
         await self._tg.__aenter__()
         name = f"mavlink[{self.sysid}]"
@@ -861,8 +864,8 @@ class MavlinkVehicle:
             handler(self, msg)
             self._updated.set()
 
-    def _on_heartbeat(self, msg: Any) -> None:
-        self._last_heartbeat_s = time.monotonic()
+    def _on_heartbeat(self, msg: Any, received_s: float | None = None) -> None:
+        self._last_heartbeat_s = time.monotonic() if received_s is None else received_s
         self._armed = bool(msg.base_mode & 128)
         self._custom_mode = int(msg.custom_mode)
         self._system_status = int(msg.system_status)
