@@ -42,6 +42,8 @@ class Broker:
     Attributes:
         kind: ``"mosquitto"`` or ``"amqtt"``.
         persistent: Whether sessions and queued messages survive :meth:`restart`.
+        queues_offline: Whether QoS-1 messages are kept for an offline persistent session
+            (amqtt 0.12 did not deliver them in our runs).
         users: ``{username: password}`` when anonymous clients are refused, else empty.
     """
 
@@ -57,12 +59,14 @@ class Broker:
         if exe is not None:
             self.kind = "mosquitto"
             self.persistent = True
+            self.queues_offline = True
             self._argv = [exe, "-c", str(self._mosquitto_config())]
         else:
             if self.users:
                 pytest.skip("the amqtt fallback broker is run without a password file")
             self.kind = "amqtt"
             self.persistent = False
+            self.queues_offline = False
             self._argv = [sys.executable, "-m", "amqtt.scripts.broker_script", "-c"]
             self._argv.append(str(self._amqtt_config()))
 

@@ -272,13 +272,13 @@ async def test_reconnects_with_backoff_resubscribes_and_sends_its_queue(
 async def test_persistent_session_gets_what_was_published_while_away(
     mqtt_broker: Broker, broker_restarts: bool
 ) -> None:
-    if broker_restarts and not mqtt_broker.persistent:
-        pytest.skip(f"{mqtt_broker.kind} keeps no sessions across a restart")
+    if not mqtt_broker.queues_offline or (broker_restarts and not mqtt_broker.persistent):
+        pytest.skip(f"{mqtt_broker.kind} does not keep this session's messages")
 
-    async def fc() -> MqttBus:
+    def fc() -> MqttBus:
         return MqttBus(mqtt_broker.url, client_id="fc-main", persistent_session=True)
 
-    async with await fc() as bus, bus.subscribe(OrderRequest):
+    async with fc() as bus, bus.subscribe(OrderRequest):
         pass  # the FC subscribes once, then goes away
     async with MqttBus(mqtt_broker.url) as submitter:
         for msg in _orders(0, 20):
@@ -286,7 +286,7 @@ async def test_persistent_session_gets_what_was_published_while_away(
         await submitter.flush(timeout_s=_WAIT_S)
     if broker_restarts:
         await asyncio.to_thread(mqtt_broker.restart)
-    async with await fc() as bus:
+    async with fc() as bus:
         await _until(lambda: bus.stats.received == 20)  # before any subscription: held
         async with bus.subscribe(OrderRequest) as sub:
             assert await _take(sub, 20) == _orders(0, 20)
