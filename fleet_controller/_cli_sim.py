@@ -28,7 +28,8 @@ def add_config_arguments(p: argparse.ArgumentParser, *, horizon: bool = True) ->
     g.add_argument("--tau", type=float, metavar="MIN", help="mean inter-arrival time (min)")
     if horizon:
         g.add_argument("--weeks", type=float, metavar="W", help="operation period (weeks)")
-    g.add_argument("--uavs", type=int, metavar="N", help="fleet size")
+    if horizon:
+        g.add_argument("--uavs", type=int, metavar="N", help="fleet size")
     g.add_argument(
         "--strategy",
         metavar="S",
