@@ -351,13 +351,13 @@ def run_sweep(
     ``workers`` local processes (default: all CPUs; 1 runs in this process), or the Dask
     scheduler at ``scheduler``. Interrupting loses only the trials that were running.
     """
+    if workers is not None and workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     trials = plan(spec, out)
     todo = [t for t in trials if not _is_done(t, out)]
     _write_manifest(spec, out, argv)
-    if workers is not None and workers < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers!r}")
     n_workers = workers or os.cpu_count() or 1
     bar = ex.Progress(len(trials), len(trials) - len(todo), enabled=progress, label=spec.phase)
     failed: list[tuple[str, str]] = []
@@ -429,8 +429,6 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
 def run(args: argparse.Namespace) -> int:
     """Run ``fleet sweep``."""
     spec = spec_from_args(args)
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers!r}")
     result = run_sweep(
         spec,
         args.out,
