@@ -12,12 +12,19 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
-from collections.abc import AsyncIterator
-from typing import Generic, TypeVar
+from collections.abc import AsyncIterator, Coroutine
+from typing import Any, Generic, TypeVar
 
 from fleet_controller._exceptions import CommandRejected
+from fleet_controller.vehicles import BatterySample, PositionSample, VehicleStatus
 
-__all__ = ["MAV_RESULT_NAMES", "SampleFanout", "command_rejected"]
+__all__ = [
+    "MAV_RESULT_NAMES",
+    "BackgroundTasks",
+    "SampleFanout",
+    "TelemetryState",
+    "command_rejected",
+]
 
 MAV_RESULT_NAMES = {
     0: "ACCEPTED",
@@ -102,3 +109,105 @@ class SampleFanout(Generic[T]):
                 await sub.wakeup.wait()
         finally:
             self._subscribers.discard(sub)
+
+
+class BackgroundTasks:
+    """Named background loops in one TaskGroup, owned by an async context manager.
+
+    ``await start({"name": coro, ...})`` in ``__aenter__``, ``await stop(*exc_info)`` in
+    ``__aexit__``: the loops are cancelled and awaited, a cancellation of the body is
+    passed through, and any other error of the body propagates by itself.
+    """
+
+    def __init__(self) -> None:
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+
+    @property
+    def running(self) -> bool:
+        """True between :meth:`start` and :meth:`stop`."""
+        return self._tg is not None
+
+    async def start(self, loops: dict[str, Coroutine[Any, Any, None]]) -> None:
+        """Enter the TaskGroup and start ``loops`` (name -> coroutine)."""
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        self._tasks = [self._tg.create_task(coro, name=name) for name, coro in loops.items()]
+
+    async def stop(self, *exc_info: object) -> None:
+        """Cancel the loops and leave the TaskGroup."""
+        for task in self._tasks:
+            task.cancel()
+        exc_type = exc_info[0] if exc_info else None
+        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
+        tg, self._tg = self._tg, None
+        if tg is not None:
+            await tg.__aexit__(*passed)  # type: ignore[arg-type]
+
+
+class TelemetryState:
+    """Latest samples and their iterators: the telemetry half of the Vehicle protocol."""
+
+    def __init__(self) -> None:
+        self._battery: BatterySample | None = None
+        self._position: PositionSample | None = None
+        self._battery_out: SampleFanout[BatterySample] = SampleFanout()
+        self._position_out: SampleFanout[PositionSample] = SampleFanout()
+        self._status_out: SampleFanout[VehicleStatus] = SampleFanout()
+        self._last_status: VehicleStatus | None = None
+
+    @property
+    def battery(self) -> BatterySample | None:
+        """The latest battery sample."""
+        return self._battery
+
+    @property
+    def position(self) -> PositionSample | None:
+        """The latest position sample."""
+        return self._position
+
+    @property
+    def status(self) -> VehicleStatus:  # pragma: no cover - overridden
+        """The latest status."""
+        raise NotImplementedError
+
+    def battery_samples(self) -> AsyncIterator[BatterySample]:
+        """Every new battery sample (strictly increasing ``time_s``) until the vehicle closes."""
+        return self._battery_out.subscribe()
+
+    def position_samples(self) -> AsyncIterator[PositionSample]:
+        """Every new position sample (strictly increasing ``time_s``) until the vehicle closes."""
+        return self._position_out.subscribe()
+
+    def status_updates(self) -> AsyncIterator[VehicleStatus]:
+        """Every change of :attr:`status` (e.g. ``connected`` dropping) until closed.
+
+        An extension of the Vehicle protocol (proposed for it).
+        """
+        return self._status_out.subscribe()
+
+    def _publish_position(self, sample: PositionSample) -> bool:
+        """Keep and publish ``sample`` unless it is not newer than the latest one."""
+        if self._position is not None and sample.time_s <= self._position.time_s:
+            return False
+        self._position = sample
+        self._position_out.publish(sample)
+        return True
+
+    def _publish_battery_sample(self, sample: BatterySample) -> bool:
+        """Keep and publish ``sample`` unless it is not newer than the latest one."""
+        if self._battery is not None and sample.time_s <= self._battery.time_s:
+            return False
+        self._battery = sample
+        self._battery_out.publish(sample)
+        return True
+
+    def _status_changed(self) -> None:
+        status = self.status
+        if status != self._last_status:
+            self._last_status = status
+            self._status_out.publish(status)
+
+    def _close_telemetry(self) -> None:
+        for fanout in (self._battery_out, self._position_out, self._status_out):
+            fanout.close()

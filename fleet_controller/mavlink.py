@@ -37,7 +37,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,7 +51,11 @@ from fleet_controller._exceptions import (
     LinkError,
     LinkTimeout,
 )
-from fleet_controller._mavlink_common import SampleFanout, command_rejected
+from fleet_controller._mavlink_common import (
+    BackgroundTasks,
+    TelemetryState,
+    command_rejected,
+)
 from fleet_controller._mavlink_profiles import (
     PROFILES,
     AutopilotProfile,
@@ -331,8 +335,7 @@ class MavlinkLink:
         self._new_vehicle = asyncio.Event()
         self._claimed: set[int] = set()
         self._handlers: dict[int, Callable[[Any], None]] = {}
-        self._tg: asyncio.TaskGroup | None = None
-        self._tasks: list[asyncio.Task[None]] = []
+        self._loops = BackgroundTasks()
         self._closed = False
         self.rx_frames = 0
         self.rx_bad = 0
@@ -345,27 +348,18 @@ class MavlinkLink:
 
     async def __aenter__(self) -> MavlinkLink:
         await self._open()
-        self._tg = asyncio.TaskGroup()
-        await self._tg.__aenter__()
         name = f"mavlink[{self.url}]"
-        self._tasks = [self._tg.create_task(self._heartbeat_loop(), name=f"{name}.heartbeat")]
+        loops = {f"{name}.heartbeat": self._heartbeat_loop()}
         if self._scheme == "tcp":
-            self._tasks.append(
-                self._tg.create_task(self._reconnect_loop(), name=f"{name}.tcp_reconnect")
-            )
+            loops[f"{name}.tcp_reconnect"] = self._reconnect_loop()
+        await self._loops.start(loops)
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
         self._closed = True
-        for task in self._tasks:
-            task.cancel()
-        exc_type = exc_info[0] if exc_info else None
-        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
         try:
-            if self._tg is not None:
-                await self._tg.__aexit__(*passed)  # type: ignore[arg-type]
+            await self._loops.stop(*exc_info)
         finally:
-            self._tg = None
             if self._transport is not None:
                 self._transport.close()
                 self._transport = None
@@ -610,7 +604,7 @@ def _name(raw: Any) -> str:
     return str(raw).split("\x00", 1)[0]
 
 
-class MavlinkVehicle:
+class MavlinkVehicle(TelemetryState):
     """One vehicle on a :class:`MavlinkLink`, a :class:`~fleet_controller.vehicles.Vehicle`.
 
     Parameters
@@ -636,6 +630,7 @@ class MavlinkVehicle:
         config: VehicleConfig | None = None,
         profile: AutopilotProfile | None = None,
     ) -> None:
+        super().__init__()
         self.link = link
         self.sysid = sysid
         self.compid = 1
@@ -644,8 +639,6 @@ class MavlinkVehicle:
         self._profile = profile
         self._owns_link = False
         self._clock = _VehicleTime()
-        self._battery: BatterySample | None = None
-        self._position: PositionSample | None = None
         self._home: tuple[float, float, float] | None = None
         self._armed = False
         self._custom_mode: int | None = None
@@ -653,7 +646,6 @@ class MavlinkVehicle:
         self._landed = LandedState.UNKNOWN
         self._connected = False
         self._last_heartbeat_s = -math.inf
-        self._status: VehicleStatus | None = None
         self._battery_status: Any = None
         self._sys_status: Any = None
         self._has_soc_value = False
@@ -668,11 +660,7 @@ class MavlinkVehicle:
         self._pending: dict[int, asyncio.Future[int]] = {}
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
-        self._battery_out: SampleFanout[BatterySample] = SampleFanout()
-        self._position_out: SampleFanout[PositionSample] = SampleFanout()
-        self._status_out: SampleFanout[VehicleStatus] = SampleFanout()
-        self._tg: asyncio.TaskGroup | None = None
-        self._tasks: list[asyncio.Task[None]] = []
+        self._loops = BackgroundTasks()
         self._entered = False
         self._closed = False
 
@@ -754,22 +742,17 @@ class MavlinkVehicle:
         self.link._attach(self.sysid, self._on_message)
         if time.monotonic() - seen.heartbeat_s < c.heartbeat_timeout_s:
             self._on_heartbeat(seen.heartbeat, seen.heartbeat_s)
-        self._tg = asyncio.TaskGroup()
-        await self._tg.__aenter__()
         name = f"mavlink[{self.sysid}]"
-        self._tasks = [
-            self._tg.create_task(self._watchdog(), name=f"{name}.watchdog"),
-            self._tg.create_task(self._home_loop(), name=f"{name}.home"),
-        ]
+        loops = {f"{name}.watchdog": self._watchdog(), f"{name}.home": self._home_loop()}
         if c.request_streams:
-            self._tasks.append(self._tg.create_task(self._stream_loop(), name=f"{name}.streams"))
+            loops[f"{name}.streams"] = self._stream_loop()
+        await self._loops.start(loops)
 
     async def __aexit__(self, *exc_info: object) -> None:
         self._closed = True
         if self.sysid is not None:
             self.link._detach(self.sysid)
-        for fanout in (self._battery_out, self._position_out, self._status_out):
-            fanout.close()
+        self._close_telemetry()
         closed = LinkError(f"sysid {self.sysid}: vehicle closed")
         for fut in self._pending.values():
             if not fut.done():
@@ -778,17 +761,11 @@ class MavlinkVehicle:
             for pfut in futs:
                 if not pfut.done():
                     pfut.set_exception(closed)
-        for task in self._tasks:
-            task.cancel()
-        exc_type = exc_info[0] if exc_info else None
-        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
         try:
-            if self._tg is not None:
-                await self._tg.__aexit__(*passed)  # type: ignore[arg-type]
+            await self._loops.stop(*exc_info)
         finally:
-            self._tg = None
             if self._owns_link:
-                await self.link.__aexit__(*passed)
+                await self.link.__aexit__(*exc_info)
 
     # ------------------------------------------------------------------ telemetry (public)
 
@@ -800,40 +777,11 @@ class MavlinkVehicle:
         return self._home
 
     @property
-    def battery(self) -> BatterySample | None:
-        """The latest battery sample."""
-        return self._battery
-
-    @property
-    def position(self) -> PositionSample | None:
-        """The latest position sample."""
-        return self._position
-
-    @property
     def status(self) -> VehicleStatus:
         """Armed, mode, landed state, link health (from HEARTBEAT and EXTENDED_SYS_STATE)."""
-        return self._make_status()
-
-    def battery_samples(self) -> AsyncIterator[BatterySample]:
-        """Every new battery sample (strictly increasing ``time_s``) until the vehicle closes."""
-        return self._battery_out.subscribe()
-
-    def position_samples(self) -> AsyncIterator[PositionSample]:
-        """Every new position sample (strictly increasing ``time_s``) until the vehicle closes."""
-        return self._position_out.subscribe()
-
-    def status_updates(self) -> AsyncIterator[VehicleStatus]:
-        """Every change of :attr:`status` (e.g. ``connected`` dropping) until closed.
-
-        An extension of the Vehicle protocol (proposed for it).
-        """
-        return self._status_out.subscribe()
-
-    def _make_status(self) -> VehicleStatus:
         p = self._profile
-        mode = (
-            "unknown" if p is None or self._custom_mode is None else p.mode_name(self._custom_mode)
-        )
+        known = p is not None and self._custom_mode is not None
+        mode = p.mode_name(self._custom_mode) if known else "unknown"  # type: ignore[union-attr,arg-type]
         return VehicleStatus(
             armed=self._armed,
             mode=mode,
@@ -841,12 +789,6 @@ class MavlinkVehicle:
             connected=self._connected,
             emergency=self._system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY),
         )
-
-    def _status_changed(self) -> None:
-        status = self._make_status()
-        if status != self._status:
-            self._status = status
-            self._status_out.publish(status)
 
     # ------------------------------------------------------------------ receive
 
@@ -870,7 +812,7 @@ class MavlinkVehicle:
         self._custom_mode = int(msg.custom_mode)
         self._system_status = int(msg.system_status)
         if not self._connected:
-            if self._had_heartbeat:
+            if self._had_heartbeat:  # not the first one
                 log.info("sysid %s: heartbeats resumed", self.sysid)
                 self._reconnected.set()
             self._connected = True
@@ -890,18 +832,16 @@ class MavlinkVehicle:
         fut.set_result(int(msg.result))
 
     def _on_position(self, msg: Any) -> None:
-        t = self._clock.seconds(msg.time_boot_ms)
-        if self._position is not None and t <= self._position.time_s:
-            return  # out of order: never go back in time
-        self._position = PositionSample(
-            lat_deg=msg.lat * 1e-7,
-            lon_deg=msg.lon * 1e-7,
-            alt_amsl_m=msg.alt / 1000.0,
-            relative_alt_m=msg.relative_alt / 1000.0,
-            time_s=t,
-            ground_speed_m_s=math.hypot(msg.vx, msg.vy) / 100.0,
+        self._publish_position(  # an older (out-of-order) one is dropped
+            PositionSample(
+                lat_deg=msg.lat * 1e-7,
+                lon_deg=msg.lon * 1e-7,
+                alt_amsl_m=msg.alt / 1000.0,
+                relative_alt_m=msg.relative_alt / 1000.0,
+                time_s=self._clock.seconds(msg.time_boot_ms),
+                ground_speed_m_s=math.hypot(msg.vx, msg.vy) / 100.0,
+            )
         )
-        self._position_out.publish(self._position)
 
     def _electrical(self) -> tuple[float, float]:
         bs, ss = self._battery_status, self._sys_status
@@ -917,13 +857,10 @@ class MavlinkVehicle:
         return math.nan, math.nan
 
     def _publish_battery(self, soc_percent: float, t: float) -> None:
-        if self._battery is not None and t <= self._battery.time_s:
-            return
         volts, amps = self._electrical()
-        self._battery = BatterySample(
-            soc_percent=soc_percent, time_s=t, voltage_v=volts, current_a=amps
+        self._publish_battery_sample(
+            BatterySample(soc_percent=soc_percent, time_s=t, voltage_v=volts, current_a=amps)
         )
-        self._battery_out.publish(self._battery)
 
     def _estimated_time_s(self) -> float | None:
         latest = self._clock.latest_s
@@ -1103,7 +1040,7 @@ class MavlinkVehicle:
     # ------------------------------------------------------------------ the command protocol
 
     def _ensure_open(self) -> None:
-        if self._tg is None or self._closed:
+        if not self._loops.running or self._closed:
             raise LinkError(f"vehicle {self.sysid} is not open (use 'async with')")
 
     async def _command(
@@ -1137,6 +1074,8 @@ class MavlinkVehicle:
                     del self._pending[command]
                 if not fut.done():
                     fut.cancel()
+                elif not fut.cancelled():
+                    fut.exception()  # retrieved here even if this task is being cancelled
         name = COMMAND_NAMES.get(command, str(command))
         if fut.cancelled():
             raise LinkTimeout(
@@ -1175,7 +1114,11 @@ class MavlinkVehicle:
                 self.sysid, self.compid, name.encode(), value, MAV_PARAM_TYPE_REAL32
             )
             self.link.send(msg, self.sysid)
-            done, _ = await asyncio.wait({fut}, timeout=self.config.command_timeout_s)
+            try:
+                done, _ = await asyncio.wait({fut}, timeout=self.config.command_timeout_s)
+            finally:
+                if fut.done() and not fut.cancelled():
+                    fut.exception()  # retrieved even if this task is being cancelled
             if done:
                 return fut.result()
             fut.cancel()

@@ -261,7 +261,7 @@ async def test_command_never_acked_times_out_after_the_retries_and_leaks_nothing
             assert len(arms) == NO_STREAMS.command_tries
             assert [m.confirmation for m in arms] == list(range(NO_STREAMS.command_tries))
             assert 400 not in v._pending
-        assert v._tg is None and v._pending == {}
+        assert not v._loops.running and v._pending == {}
         leftovers = {t.get_name() for t in asyncio.all_tasks() - before if not t.done()}
         assert not leftovers
 

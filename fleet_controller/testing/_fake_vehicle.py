@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import AsyncIterator
 from typing import Any
 
 from energy import DEFAULT_PARAMS, Battery, EnergyParams, discharge_rate_pct_s
 from fleet_controller._exceptions import LinkError, LinkTimeout
-from fleet_controller._mavlink_common import SampleFanout, command_rejected
+from fleet_controller._mavlink_common import BackgroundTasks, TelemetryState, command_rejected
 from fleet_controller.clock import Clock, ScaledClock
 from fleet_controller.vehicles import BatterySample, LandedState, PositionSample, VehicleStatus
 
@@ -47,7 +46,7 @@ _MODES = {
 DENIED = 2
 
 
-class FakeVehicle:
+class FakeVehicle(TelemetryState):
     """An in-memory aircraft implementing :class:`~fleet_controller.vehicles.Vehicle`.
 
     Parameters
@@ -94,6 +93,7 @@ class FakeVehicle:
     ) -> None:
         if autopilot not in _MODES:
             raise ValueError(f"autopilot must be one of {sorted(_MODES)}, got {autopilot!r}")
+        super().__init__()
         for name, value in (
             ("climb_rate_m_s", climb_rate_m_s),
             ("descent_rate_m_s", descent_rate_m_s),
@@ -132,14 +132,7 @@ class FakeVehicle:
         self._reject: dict[str, int] = {}
         self.commands: list[tuple[float, str, tuple[Any, ...]]] = []
         self.rates_hz: dict[str, float] = {}
-        self._battery: BatterySample | None = None
-        self._position: PositionSample | None = None
-        self._battery_out: SampleFanout[BatterySample] = SampleFanout()
-        self._position_out: SampleFanout[PositionSample] = SampleFanout()
-        self._status_out: SampleFanout[VehicleStatus] = SampleFanout()
-        self._last_status: VehicleStatus | None = None
-        self._tg: asyncio.TaskGroup | None = None
-        self._tasks: list[asyncio.Task[None]] = []
+        self._loops = BackgroundTasks()
         self._open = False
 
     def __repr__(self) -> str:
@@ -152,27 +145,14 @@ class FakeVehicle:
 
     async def __aenter__(self) -> FakeVehicle:
         self._open = True
-        self._tg = asyncio.TaskGroup()
-        await self._tg.__aenter__()
-        self._tasks = [
-            self._tg.create_task(self._telemetry_loop(), name=f"fake[{self.uav_id}].telemetry")
-        ]
+        await self._loops.start({f"fake[{self.uav_id}].telemetry": self._telemetry_loop()})
         self._sample()
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
         self._open = False
-        for fanout in (self._battery_out, self._position_out, self._status_out):
-            fanout.close()
-        for task in self._tasks:
-            task.cancel()
-        exc_type = exc_info[0] if exc_info else None
-        passed = exc_info if exc_type is asyncio.CancelledError else (None, None, None)
-        try:
-            if self._tg is not None:
-                await self._tg.__aexit__(*passed)  # type: ignore[arg-type]
-        finally:
-            self._tg = None
+        self._close_telemetry()
+        await self._loops.stop(*exc_info)
 
     async def _telemetry_loop(self) -> None:
         while True:
@@ -183,21 +163,18 @@ class FakeVehicle:
     def _sample(self) -> None:
         self.advance()
         t = self._t
-        if self._position is None or t > self._position.time_s:
-            lat, lon = self.latlon()
-            self._position = PositionSample(
-                lat_deg=lat,
-                lon_deg=lon,
-                alt_amsl_m=self._home[2] + self.u,
-                relative_alt_m=self.u,
-                time_s=t,
-                ground_speed_m_s=self._speed,
-            )
-            self._position_out.publish(self._position)
-            self._battery = BatterySample(
-                soc_percent=max(self.battery_model.soc_percent, 0.0), time_s=t
-            )
-            self._battery_out.publish(self._battery)
+        lat, lon = self.latlon()
+        position = PositionSample(
+            lat_deg=lat,
+            lon_deg=lon,
+            alt_amsl_m=self._home[2] + self.u,
+            relative_alt_m=self.u,
+            time_s=t,
+            ground_speed_m_s=self._speed,
+        )
+        if self._publish_position(position):
+            soc = max(self.battery_model.soc_percent, 0.0)
+            self._publish_battery_sample(BatterySample(soc_percent=soc, time_s=t))
         self._status_changed()
 
     # ------------------------------------------------------------------ faults
@@ -340,16 +317,6 @@ class FakeVehicle:
         return self._home
 
     @property
-    def battery(self) -> BatterySample | None:
-        """The latest battery sample."""
-        return self._battery
-
-    @property
-    def position(self) -> PositionSample | None:
-        """The latest position sample."""
-        return self._position
-
-    @property
     def status(self) -> VehicleStatus:
         """Armed, mode, landed state, link health."""
         return VehicleStatus(
@@ -359,24 +326,6 @@ class FakeVehicle:
             connected=self._heartbeats and self._open,
             emergency=self.lost,
         )
-
-    def _status_changed(self) -> None:
-        status = self.status
-        if status != self._last_status:
-            self._last_status = status
-            self._status_out.publish(status)
-
-    def battery_samples(self) -> AsyncIterator[BatterySample]:
-        """Every new battery sample until the vehicle closes."""
-        return self._battery_out.subscribe()
-
-    def position_samples(self) -> AsyncIterator[PositionSample]:
-        """Every new position sample until the vehicle closes."""
-        return self._position_out.subscribe()
-
-    def status_updates(self) -> AsyncIterator[VehicleStatus]:
-        """Every change of :attr:`status` until the vehicle closes."""
-        return self._status_out.subscribe()
 
     # ------------------------------------------------------------------ Vehicle: commands
 
