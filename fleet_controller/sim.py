@@ -62,6 +62,9 @@ _P_WEEK = 2
 #: agents' own answer), never skip a slot where a UAV would bid.
 _SOC_EPS = 1e-9
 
+#: The largest SoC a battery that is not full can show.
+_BELOW_FULL = math.nextafter(100.0, 0.0)
+
 #: Bid windows are computed ahead for this many future orders.
 _CHUNK = 256
 
@@ -178,8 +181,14 @@ class Simulation:
         return math.floor(soc / q + 0.5) * q
 
     def _soc_at_fc(self, i: int, t: float) -> float:
-        """True SoC of UAV ``i`` charging at the FC at time ``t``."""
-        return 100.0 - (100.0 - self._soc0[i]) * math.exp(-(t - self._t0[i]) / self._tau_c)
+        """True SoC of UAV ``i`` charging at the FC at time ``t``.
+
+        The charge curve only approaches 100 %: a battery that is not full never reads
+        100.0 (in floats it would, some 300 h after landing, as an artefact).
+        """
+        head = 100.0 - self._soc0[i]
+        soc = 100.0 - head * math.exp(-(t - self._t0[i]) / self._tau_c)
+        return _BELOW_FULL if head > 0.0 and soc >= 100.0 else soc
 
     def _log(self, *row: Any) -> None:
         if self.record_events:
@@ -188,25 +197,30 @@ class Simulation:
     # -- bid windows ---------------------------------------------------------------------
 
     def _obs_window_to_true(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Measured-SoC window -> true-SoC window (rounding), widened by the safety margin."""
+        """Measured-SoC window -> true-SoC window (undoing the rounding, if any)."""
         q = self._q
         if q > 0:
             with np.errstate(invalid="ignore"):
                 lo = (np.ceil(lo / q - 1e-9) - 0.5) * q
                 hi = (np.floor(hi / q + 1e-9) + 0.5) * q
-        return lo - _SOC_EPS, hi + _SOC_EPS
+        return lo, hi
 
     def _soc_window_to_time(
         self, i: int, lo: np.ndarray, hi: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Times at which UAV ``i``, charging from now on, is inside ``[lo, hi]``."""
+        """Times at which UAV ``i``, charging from now on, is inside ``[lo, hi]`` (true SoC).
+
+        The window is widened by ``_SOC_EPS`` first, so rounding can only make a slot a
+        candidate early; a lower bound of 100 % or more is never reached unless full.
+        """
         s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
         head = 100.0 - s0
+        lo_w, hi_w = lo - _SOC_EPS, hi + _SOC_EPS
         with np.errstate(divide="ignore", invalid="ignore"):
-            ta = t0 + tau * np.log(head / (100.0 - lo))
-            tb = t0 + tau * np.log(head / (100.0 - hi))
-        ta = np.where(lo <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
-        tb = np.where(hi < s0, -np.inf, np.where(hi >= 100.0, np.inf, tb))
+            ta = t0 + tau * np.log(head / (100.0 - lo_w))
+            tb = t0 + tau * np.log(head / (100.0 - hi_w))
+        ta = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
+        tb = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, tb))
         return ta, tb
 
     def _policy_window(self, agent: UavAgent, d: np.ndarray, m: np.ndarray, *, any_bid: bool):
