@@ -385,7 +385,9 @@ class AgentService:
     bus, clock
         As for the FC.
     cruise_alt_m : float, default 10
-        Flight altitude above home (low: the descent at home is not in the energy budget).
+        Flight altitude above home.
+    approach_alt_m : float, default 2
+        Height above home at the end of the (descending) flight home, before landing.
     delivery_radius_m : float, default 0
         The parcel is delivered this far short of the destination.
     state_path : path, optional
@@ -402,11 +404,12 @@ class AgentService:
         clock: Clock,
         *,
         cruise_alt_m: float = 10.0,
+        approach_alt_m: float = 2.0,
         delivery_radius_m: float = 0.0,
         arrive_tolerance_m: float = 2.0,
         state_path: str | Path | None = None,
         status_period_s: float = 1.0,
-        flight_rates_hz: tuple[float, float] = (10.0, 10.0),
+        flight_rates_hz: tuple[float, float] = (50.0, 20.0),
         on_change: Callable[[AgentService], None] | None = None,
     ) -> None:
         self.agent = agent
@@ -414,6 +417,7 @@ class AgentService:
         self.bus = bus
         self.clock = clock
         self.cruise_alt_m = cruise_alt_m
+        self.approach_alt_m = approach_alt_m
         self.delivery_radius_m = delivery_radius_m
         self.arrive_tolerance_m = arrive_tolerance_m
         self.state_path = Path(state_path) if state_path else None
@@ -430,6 +434,7 @@ class AgentService:
         self._status_changed = asyncio.Event()
         self._offset = math.inf
         self._target = (0.0, 0.0)
+        self._anchor: tuple[float, float] | None = None
         if self.state_path is not None and self.state_path.exists():
             self._load_policy()
 
@@ -640,7 +645,12 @@ class AgentService:
             await v.set_telemetry_rate("position", self.flight_rates_hz[1])
         await v.load_payload(award.mass_kg)
         await v.arm()
+        b = v.battery
         await v.takeoff(self.cruise_alt_m)
+        # Charging stops when armed and the vehicle draws hover power from lift-off on:
+        # (take-off time, last ground reading) anchors the discharge line, so one sample in
+        # the air is enough to predict the abort.
+        self._anchor = None if b is None else (self.clock.now(), b.soc_percent)
         lat, lon = destination(
             v.home, award.bearing_deg, max(award.distance_m - self.delivery_radius_m, 0.0)
         )
@@ -668,7 +678,13 @@ class AgentService:
         """
         v = self.vehicle
         trend = LinearTrend()
-        seen_b = seen_p = -math.inf
+        # Samples from before this leg (e.g. taken on the ground while charging) would bend
+        # the fitted discharge line: only what arrives from now on counts.
+        seen_b = v.battery.time_s if v.battery is not None else -math.inf
+        seen_p = -math.inf
+        if threshold is not None and self._anchor is not None and math.isfinite(self._offset):
+            t_anchor, soc_anchor = self._anchor
+            trend.add(t_anchor - self._offset, soc_anchor)
         while True:
             if v.status.emergency:
                 return "lost", self.clock.now()
@@ -680,8 +696,8 @@ class AgentService:
                 if fresh:
                     seen_b = b.time_s
                     trend.add(b.time_s, b.soc_percent)
-                if b.soc_percent <= threshold:
-                    return "aborted", now
+                    if b.soc_percent <= threshold:
+                        return "aborted", now
                 tc = trend.time_at(threshold)
                 if tc is not None:
                     t_cross = self._vehicle_to_clock(tc, False)
@@ -715,15 +731,17 @@ class AgentService:
         return ("delivered" if outcome == "arrived" else outcome), t
 
     async def _return_home(self, award: Award) -> None:
-        """Fly straight home at cruise altitude and land (RTL only as a fallback).
+        """Fly straight home, descending to ``approach_alt_m``, and land (RTL as a fallback).
 
-        An autopilot's own RTL first climbs to its return altitude (PX4: 60 m), which costs
-        energy the abort rule did not budget for.
+        The return has the energy the abort rule left (``xi * SoC_takeoff``), which is what
+        the way out cost horizontally. An autopilot's own RTL first climbs to its return
+        altitude (PX4: 60 m) and a descent at home takes time the rule did not budget for;
+        descending on the way home overlaps it with the horizontal flight instead.
         """
         agent, v = self.agent, self.vehicle
         home = v.home
-        try:
-            await v.goto(home[0], home[1], self.cruise_alt_m)
+        try:  # descend on the way (as the climb overlaps the way out), then land from low
+            await v.goto(home[0], home[1], min(self.approach_alt_m, self.cruise_alt_m))
             outcome, _ = await self._fly_to(home[0], home[1], None)
             if outcome == "lost":
                 await self._lost(self.clock.now())
