@@ -17,6 +17,7 @@ __all__ = ["main"]
 _COMMANDS: tuple[str, ...] = (
     "fleet_controller._cli_sim",
     "fleet_controller._cli_run",
+    "fleet_controller._cli_split",
     "fleet_controller.sweep",
     "fleet_controller.report",
     "mav_sim.cli",
