@@ -14,7 +14,7 @@ import logging
 import math
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +29,7 @@ from fleet_controller.fc import FulfilmentCentre
 from fleet_controller.metrics import summarize
 from fleet_controller.runtime import AgentService, FcService
 from fleet_controller.sim import build_agents, fleet_soh, order_schedule
-from fleet_controller.vehicles import LandedState
+from fleet_controller.vehicles import LandedState, Vehicle
 
 __all__ = ["LiveConfig", "LiveRun", "free_udp_base_port", "run_live"]
 
@@ -152,10 +152,14 @@ async def run_live(
     stop: asyncio.Event | None = None,
     on_start: Callable[[LiveRun], None] | None = None,
     bus: Bus | None = None,
+    vehicles: Sequence[Vehicle] | None = None,
+    clock: ScaledClock | None = None,
 ) -> dict[str, Any]:
-    """Run the FC and the agents until the horizon (or ``stop``); return the metrics record."""
-    from fleet_controller.mavlink import MavlinkLink
+    """Run the FC and the agents until the horizon (or ``stop``); return the metrics record.
 
+    ``vehicles`` (entered and ready, one per UAV, e.g. ``FakeVehicle``s sharing ``clock``)
+    replace the emulator and ``connect`` URLs; ``bus`` replaces the in-process bus.
+    """
     sim = config.sim
     stop = stop or asyncio.Event()
     run = LiveRun(config)
@@ -164,39 +168,10 @@ async def run_live(
     agents = build_agents(sim, soh)
     wall0 = time.perf_counter()
     async with AsyncExitStack() as stack:
-        if config.connect:
-            urls = list(config.connect)
-            shared = len(urls) == 1
-        else:
-            import mav_sim
-
-            base = config.base_port or free_udp_base_port(sim.uavs)
-            emu = mav_sim.EmulatorConfig(
-                n_vehicles=sim.uavs,
-                autopilot=config.autopilot,
-                base_port=base,
-                speedup=config.speedup,
-                seed=sim.seed,
-                soh=tuple(float(s) for s in soh),
-                tlog_path=config.tlog,
-                signing_key=config.signing_key,
-                energy=sim.energy,
-                auto_disarm_s=0.5,
-            )
-            run.emulator = await stack.enter_async_context(mav_sim.EmulatedFleet(emu))
-            urls = [e.pymavlink_url for e in run.emulator.endpoints]
-            shared = False
-        links = []
-        for url in urls if not shared else urls[:1]:
-            links.append(await stack.enter_async_context(MavlinkLink(url)))
-        vehicles = []
-        for i in range(sim.uavs):
-            link = links[0] if shared else links[i]
-            v = await link.vehicle(None, timeout_s=15.0, uav_id=i)
-            vehicles.append(await stack.enter_async_context(v))
-        await asyncio.gather(*(v.wait_ready(timeout_s=30.0) for v in vehicles))
+        if vehicles is None:
+            vehicles = await _open_vehicles(stack, config, soh, run)
         run.bus = bus or await stack.enter_async_context(InProcessBus())
-        clock = ScaledClock(config.speedup)
+        clock = clock or ScaledClock(config.speedup)
         run.clock = clock
         store = None
         if config.store_path:
@@ -262,6 +237,44 @@ async def run_live(
     metrics["airborne_at_end"] = run.airborne_at_end
     metrics["stopped_early"] = run.stopped_early
     return metrics
+
+
+async def _open_vehicles(
+    stack: AsyncExitStack, config: LiveConfig, soh: Any, run: LiveRun
+) -> list[Vehicle]:
+    """The embedded emulator's vehicles, or those at ``config.connect``, entered and ready."""
+    from fleet_controller.mavlink import MavlinkLink
+
+    sim = config.sim
+    if config.connect:
+        urls = list(config.connect)
+    else:
+        import mav_sim
+
+        base = config.base_port or free_udp_base_port(sim.uavs)
+        emu = mav_sim.EmulatorConfig(
+            n_vehicles=sim.uavs,
+            autopilot=config.autopilot,
+            base_port=base,
+            speedup=config.speedup,
+            seed=sim.seed,
+            soh=tuple(float(s) for s in soh),
+            tlog_path=config.tlog,
+            signing_key=config.signing_key,
+            energy=sim.energy,
+            auto_disarm_s=0.5,
+        )
+        run.emulator = await stack.enter_async_context(mav_sim.EmulatedFleet(emu))
+        urls = [e.pymavlink_url for e in run.emulator.endpoints]
+    shared = len(urls) == 1 and sim.uavs > 1
+    links = [await stack.enter_async_context(MavlinkLink(url)) for url in urls]
+    vehicles: list[Vehicle] = []
+    for i in range(sim.uavs):
+        link = links[0] if shared else links[i]
+        v = await link.vehicle(None, timeout_s=15.0, uav_id=i)
+        vehicles.append(await stack.enter_async_context(v))
+    await asyncio.gather(*(v.wait_ready(timeout_s=120.0) for v in vehicles))
+    return vehicles
 
 
 def _metrics(run: LiveRun, end_sim_s: float, wall_s: float) -> dict[str, Any]:

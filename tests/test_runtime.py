@@ -1,0 +1,195 @@
+"""The asyncio runtime with in-memory vehicles: missions, aborts, faults, persistence."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from contextlib import AsyncExitStack
+
+import pytest
+
+from fleet_controller.bus import InProcessBus
+from fleet_controller.clock import ScaledClock
+from fleet_controller.config import SimConfig
+from fleet_controller.live import LiveConfig, LiveRun, run_live
+from fleet_controller.messages import Award, Bid, BidKind, DeliveryReport, Message, UavStatus
+from fleet_controller.runtime import AgentService
+from fleet_controller.sim import build_agents, fleet_soh
+from fleet_controller.testing import FakeVehicle
+
+pytestmark = pytest.mark.asyncio
+
+
+class TapBus(InProcessBus):
+    """The in-process bus, recording every message; optionally dropping some bids."""
+
+    def __init__(self, drop_bid_every: int = 0) -> None:
+        super().__init__()
+        self.log: list[Message] = []
+        self.drop_bid_every = drop_bid_every
+        self._bids = 0
+        self.dropped = 0
+
+    async def publish(self, msg: Message) -> None:
+        if isinstance(msg, Bid) and msg.kind is not BidKind.DECLINE and self.drop_bid_every:
+            self._bids += 1
+            if self._bids % self.drop_bid_every == 0:
+                self.dropped += 1
+                return  # lost on the way
+        self.log.append(msg)
+        await super().publish(msg)
+
+
+async def fake_run(
+    sim: SimConfig,
+    *,
+    hours: float,
+    speedup: float = 1500.0,
+    bus: InProcessBus | None = None,
+    prepare=None,
+    on_start=None,
+    **live,
+) -> tuple[dict, list[FakeVehicle]]:
+    clock = ScaledClock(speedup)
+    soh = fleet_soh(sim)
+    async with AsyncExitStack() as stack:
+        vs = [
+            await stack.enter_async_context(
+                FakeVehicle(
+                    uav_id=i,
+                    clock=clock,
+                    soh=float(soh[i]),
+                    energy=sim.energy,
+                    telemetry_period_s=0.004,
+                )
+            )
+            for i in range(sim.uavs)
+        ]
+        if prepare is not None:
+            prepare(vs)
+        cfg = LiveConfig(sim=sim, hours=hours, speedup=speedup, **live)
+        m = await asyncio.wait_for(
+            run_live(cfg, vehicles=vs, clock=clock, bus=bus, on_start=on_start), timeout=120
+        )
+    return m, vs
+
+
+def _accounted(m: dict) -> None:
+    assert m["orders"] == m["delivered"] + m["pending"]
+
+
+async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
+    """Aborts happen when the true SoC is at xi * SoC_takeoff, not a sample later."""
+    sim = SimConfig(uavs=5, tau_min=6.0, seed=3, xi=0.55)
+    bus = TapBus()
+    holder: dict[str, LiveRun] = {}
+    gaps: list[float] = []
+
+    async def watch() -> None:
+        while "run" not in holder:
+            await asyncio.sleep(0.01)
+        run = holder["run"]
+        async with bus.subscribe(DeliveryReport) as sub:
+            async for r in sub:
+                if r.outcome == "aborted":
+                    s = run.agents[r.uav_id]
+                    truth = s.vehicle.battery_model.soc_percent
+                    gaps.append(truth - s.agent.xi * s.agent.attempt.soc_takeoff_percent)
+
+    task = asyncio.create_task(watch())
+    m, vs = await fake_run(sim, hours=3.0, bus=bus, on_start=lambda r: holder.update(run=r))
+    task.cancel()
+    assert m["delivered"] > 5 and m["lost"] == 0
+    _accounted(m)
+    assert gaps, "no abort happened"
+    # the abort is acted on within ~1 s of sim time of the crossing (0.12 %/s at worst)
+    assert max(abs(g) for g in gaps) < 0.15, gaps
+    assert all(not v.lost for v in vs)
+
+
+async def test_a_lost_bid_never_makes_two_uavs_take_one_order() -> None:
+    sim = SimConfig(uavs=6, tau_min=4.0, seed=5, xi=0.55)
+    bus = TapBus(drop_bid_every=3)
+    m, _ = await fake_run(sim, hours=2.0, bus=bus)
+    assert bus.dropped > 5
+    holder: dict[int, int] = {}  # order -> UAV holding it
+    for msg in bus.log:
+        if isinstance(msg, Award):
+            assert msg.order_id not in holder, f"order {msg.order_id} awarded twice"
+            holder[msg.order_id] = msg.uav_id
+        elif (
+            isinstance(msg, DeliveryReport)
+            and msg.outcome
+            in (
+                "delivered",
+                "returned",
+                "released",
+                "lost",
+            )
+            and (msg.outcome == "delivered" or holder.get(msg.order_id) == msg.uav_id)
+        ):
+            holder.pop(msg.order_id, None)
+    assert m["delivered"] > 0
+    _accounted(m)
+
+
+async def test_vehicle_whose_heartbeats_stop_is_withdrawn() -> None:
+    sim = SimConfig(uavs=3, tau_min=5.0, seed=1, xi=0.55)
+    bus = TapBus()
+    m, _ = await fake_run(sim, hours=1.0, bus=bus, prepare=lambda vs: vs[0].stop_heartbeats())
+    assert any(w[1] == 0 for w in m["withdrawn"]), m["withdrawn"]
+    assert not any(isinstance(x, Award) and x.uav_id == 0 for x in bus.log)
+    statuses = [x for x in bus.log if isinstance(x, UavStatus) and x.uav_id == 0]
+    assert statuses and not any(s.available for s in statuses)
+    assert "heartbeat" in statuses[-1].reason
+    assert m["delivered"] > 0
+
+
+async def test_command_never_acked_fails_cleanly_and_the_order_goes_back() -> None:
+    sim = SimConfig(uavs=2, tau_min=5.0, seed=2, xi=0.55)
+    bus = TapBus()
+    m, vs = await fake_run(sim, hours=1.5, bus=bus, prepare=lambda vs: vs[1].never_ack("arm"))
+    released = [x for x in bus.log if isinstance(x, DeliveryReport) and x.outcome == "released"]
+    assert released and all(r.uav_id == 1 for r in released)
+    assert not vs[1].armed
+    assert m["delivered"] > 0  # UAV 0 took the orders UAV 1 gave back
+    _accounted(m)
+
+
+async def test_policy_is_saved_after_every_update_and_resumed(tmp_path) -> None:
+    sim = SimConfig(uavs=3, tau_min=5.0, seed=4, xi=0.55)
+    m, _ = await fake_run(sim, hours=1.5, state_dir=str(tmp_path))
+    files = sorted(tmp_path.glob("uav-*.json"))
+    assert files and m["delivered"] + m["aborted"] > 0
+    state = json.loads(files[0].read_text())
+    uid = int(files[0].stem.split("-")[1])
+    agent = build_agents(sim, fleet_soh(sim))[uid]
+    svc = AgentService(
+        agent, FakeVehicle(uav_id=uid), InProcessBus(), ScaledClock(1), state_path=files[0]
+    )
+    assert svc.agent.policy.get_state() == state
+    assert state["n_updates"] >= 1
+
+
+async def test_bad_submitted_orders_are_rejected_with_a_reason(tmp_path) -> None:
+    orders = tmp_path / "orders.jsonl"
+    orders.write_text(
+        "\n".join(
+            [
+                json.dumps({"distance_m": 2000, "mass_kg": 1.0, "request_id": "ok"}),
+                json.dumps({"distance_m": -5, "mass_kg": 1.0, "request_id": "neg"}),
+                json.dumps({"distance_m": 2000, "mass_kg": 99, "request_id": "heavy"}),
+                "this is not json",
+                json.dumps({"mass_kg": 1.0}),
+            ]
+        )
+        + "\n"
+    )
+    sim = SimConfig(uavs=2, tau_min=30.0, seed=0, xi=0.55)
+    bus = TapBus()
+    m, _ = await fake_run(sim, hours=0.5, bus=bus, orders_file=str(orders))
+    rejected = [x for x in bus.log if x.TYPE == "rejected"]
+    assert m["rejected_orders"] == 4 == len(rejected)
+    reasons = " ".join(r.reason for r in rejected)
+    assert "distance_m" in reasons and "mass_kg" in reasons
+    assert m["orders"] >= 2  # the generated one at t = 0 and the good submitted one
