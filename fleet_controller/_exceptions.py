@@ -9,7 +9,8 @@ The whole tree::
     ├── LinkError                          talking to a vehicle failed
     │   ├── LinkTimeout                    no answer (e.g. no COMMAND_ACK after retries)
     │   └── CommandRejected                the vehicle answered with a refusal
-    └── BusError                           the FC <-> UAV message bus failed
+    ├── BusError                           the FC <-> UAV message bus failed
+    └── StoreError (store.py)              the FC's order store refused a change
 
 Third-party errors (OSError, pymavlink, aiomqtt) are translated at the edge with
 ``raise ... from exc``.

@@ -16,8 +16,9 @@ topic                               message              from -> to
 ``{prefix}/orders/rejected``        OrderRejected        FC -> anyone
 ==================================  ===================  ===========================
 
-Payloads are the messages' ``to_dict()`` as UTF-8 JSON. A subscription is created before
-it is iterated, so nothing published after ``subscribe()`` returns is missed::
+Payloads are the messages' ``to_dict()`` as UTF-8 JSON. A subscription is registered
+when it is entered (for MQTT: once the broker has confirmed it), so nothing published
+after ``async with bus.subscribe(...)`` has been entered is missed::
 
     async with bus.subscribe(TaskAnnouncement, Award) as sub:
         async for msg in sub:

@@ -12,6 +12,7 @@ from enum import StrEnum
 from typing import Any, ClassVar, Self
 
 __all__ = [
+    "MESSAGE_TYPES",
     "Award",
     "Bid",
     "BidKind",
@@ -39,8 +40,11 @@ class Message:
     TYPE: ClassVar[str]
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-able dict with a ``type`` key."""
+        """A JSON-able dict with a ``type`` key (non-finite floats become ``None``)."""
         d = asdict(self)  # type: ignore[call-overload]
+        for k, v in d.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                d[k] = None
         d["type"] = self.TYPE
         return d
 
@@ -54,6 +58,9 @@ class Message:
             raise ValueError(f"{cls.__name__}: unknown fields {sorted(extra)}")
         if "kind" in body and cls is Bid:
             body["kind"] = BidKind(body["kind"])
+        for f in fields(cls):  # type: ignore[arg-type]
+            if body.get(f.name, 0) is None and isinstance(f.default, float):
+                body[f.name] = math.nan  # a measurement that was not available
         return cls(**body)
 
 
@@ -188,10 +195,18 @@ class OrderRejected(Message):
     request_id: str = ""
 
 
-_TYPES: dict[str, type[Message]] = {
-    c.TYPE: c
-    for c in (TaskAnnouncement, Bid, Award, DeliveryReport, UavStatus, OrderRequest, OrderRejected)
-}
+#: Every message type, in a stable order.
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    TaskAnnouncement,
+    Bid,
+    Award,
+    DeliveryReport,
+    UavStatus,
+    OrderRequest,
+    OrderRejected,
+)
+
+_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in MESSAGE_TYPES}
 
 
 def message_from_dict(data: dict[str, Any]) -> Message:
