@@ -1,0 +1,406 @@
+"""The split deployment against real parts: a private broker, ``fleet fc`` and ``fleet agent``
+subprocesses, the mav_sim emulator over UDP and the FC's SQLite store.
+
+Timeouts here only stop a hang; no assertion depends on how fast something happened.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import pytest_asyncio
+
+import mav_sim
+from fleet_controller.config import SimConfig
+from fleet_controller.live import free_udp_base_port
+from fleet_controller.messages import DeliveryReport, OrderRejected, OrderRequest
+from fleet_controller.mqtt import MqttBus
+from fleet_controller.sim import fleet_soh, order_schedule
+from fleet_controller.store import OrderStore
+
+pytestmark = pytest.mark.network
+
+UAVS = 3
+SPEEDUP = 400.0
+HOURS = 2.0
+SEED = 7
+TAU_MIN = 6.0
+HANG_S = 120.0  # only against hangs
+EXPERIMENT = ["--uavs", str(UAVS), "--seed", str(SEED), "--tau", str(TAU_MIN)]
+
+
+def _sim() -> SimConfig:
+    return SimConfig.from_mapping(
+        {"uavs": UAVS, "seed": SEED, "tau_min": TAU_MIN, "weeks": HOURS / 168.0}
+    )
+
+
+class Procs:
+    """Child processes of one test; all are stopped (SIGTERM, then SIGKILL) at the end."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.workdir = workdir
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def spawn(self, name: str, *argv: str) -> subprocess.Popen[bytes]:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        with (
+            (self.workdir / f"{name}.out").open("ab") as out,
+            (self.workdir / f"{name}.err").open("ab") as err,
+        ):
+            p = subprocess.Popen(
+                [sys.executable, "-m", "fleet_controller.cli", *argv],
+                stdout=out,
+                stderr=err,
+                env=env,
+            )
+        self.procs.append(p)
+        return p
+
+    def log(self, name: str) -> str:
+        return "".join(
+            (self.workdir / f"{name}.{ext}").read_text(errors="replace")[-3000:]
+            for ext in ("out", "err")
+            if (self.workdir / f"{name}.{ext}").exists()
+        )
+
+    async def wait(self, p: subprocess.Popen[bytes], timeout_s: float = HANG_S) -> int:
+        deadline = time.monotonic() + timeout_s
+        while p.poll() is None:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"process {p.args} did not exit (hang)")
+            await asyncio.sleep(0.1)
+        return p.returncode
+
+    async def stop_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 30.0
+        for p in self.procs:
+            while p.poll() is None and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+
+
+@pytest_asyncio.fixture
+async def procs(tmp_path: Path) -> AsyncIterator[Procs]:
+    ps = Procs(tmp_path)
+    try:
+        yield ps
+    finally:
+        await ps.stop_all()
+
+
+@contextlib.asynccontextmanager
+async def emulated_fleet(n: int = UAVS) -> AsyncIterator[mav_sim.EmulatedFleet]:
+    sim = _sim()
+    cfg = mav_sim.EmulatorConfig(
+        n_vehicles=n,
+        base_port=free_udp_base_port(n),
+        speedup=SPEEDUP,
+        seed=SEED,
+        soh=tuple(float(s) for s in fleet_soh(sim)[:n]),
+        energy=sim.energy,
+        auto_disarm_s=0.5,
+    )
+    async with mav_sim.EmulatedFleet(cfg) as fleet:
+        yield fleet
+
+
+def start_agents(procs: Procs, fleet: mav_sim.EmulatedFleet, url: str, state: Path) -> None:
+    for i, ep in enumerate(fleet.endpoints):
+        procs.spawn(
+            f"agent{i}",
+            "agent",
+            "--uav-id",
+            str(i),
+            "--mavlink",
+            ep.pymavlink_url,
+            "--mqtt",
+            url,
+            "--speedup",
+            str(SPEEDUP),
+            "--state-dir",
+            str(state),
+            *EXPERIMENT,
+        )
+
+
+def fc_argv(url: str, store: Path, *extra: str) -> list[str]:
+    return [
+        "fc",
+        "--mqtt",
+        url,
+        "--store",
+        str(store),
+        "--speedup",
+        str(SPEEDUP),
+        "--hours",
+        str(HOURS),
+        "--json",
+        *EXPERIMENT,
+        *extra,
+    ]
+
+
+class Observer:
+    """A persistent-session MQTT client that records reports, awards and rejections."""
+
+    def __init__(self, url: str) -> None:
+        self.bus = MqttBus(url, client_id="test-observer", persistent_session=True)
+        self.messages: list[Any] = []
+        self._task: asyncio.Task[None] | None = None
+
+    async def __aenter__(self) -> Observer:
+        await self.bus.__aenter__()
+        ready = asyncio.Event()
+
+        async def listen() -> None:
+            async with self.bus.subscribe() as sub:
+                ready.set()
+                async for msg in sub:
+                    self.messages.append(msg)
+
+        self._task = asyncio.create_task(listen())
+        await ready.wait()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        assert self._task is not None
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        await self.bus.__aexit__(None, None, None)
+
+    def of(self, kind: type) -> list[Any]:
+        return [m for m in self.messages if isinstance(m, kind)]
+
+    async def wait_for(self, pred: Any, what: str, timeout_s: float = HANG_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"hang: waiting for {what}")
+            await asyncio.sleep(0.1)
+
+
+def check_store(store_path: Path, horizon_s: float) -> list[Any]:
+    """Every seeded order up to the horizon is stored once; histories are consistent."""
+    with OrderStore(store_path) as store:
+        orders = store.load()
+    arrival = order_schedule(_sim())[0]
+    expected = set(np.flatnonzero(arrival <= horizon_s).tolist())
+    generated = [s.order.order_id for s in orders if s.source == "generated"]
+    assert len(generated) == len(set(generated))
+    assert set(generated) == expected, "lost or duplicated seeded orders"
+    for s in orders:
+        holder: int | None = None
+        delivered = 0
+        for _, event, uav in s.history:
+            if event == "allocated":
+                assert holder is None, f"order {s.order.order_id} awarded twice: {s.history}"
+                assert delivered == 0
+                holder = uav
+            elif event in ("returned", "released", "lost"):
+                holder = None
+            elif event == "delivered":
+                delivered += 1
+                holder = None
+        assert delivered <= 1, s.history
+        assert (s.status == "delivered") == (delivered == 1), s
+        if s.status in ("allocated", "reserved"):
+            assert s.uav_id is not None
+    counts = {st: sum(1 for s in orders if s.status == st) for st in ("queued", "delivered")}
+    in_flight = sum(1 for s in orders if s.status in ("allocated", "reserved"))
+    assert counts["queued"] + counts["delivered"] + in_flight == len(orders)
+    return orders
+
+
+def check_reports(obs: Observer) -> None:
+    """No order is delivered by two UAVs (or twice)."""
+    by_order: dict[int, set[int]] = {}
+    for r in obs.of(DeliveryReport):
+        if r.outcome == "delivered":
+            by_order.setdefault(r.order_id, set()).add(r.uav_id)
+    assert all(len(u) == 1 for u in by_order.values()), by_order
+
+
+def fc_result(procs: Procs, name: str) -> dict[str, Any]:
+    lines = (procs.workdir / f"{name}.out").read_text().strip().splitlines()
+    assert lines, procs.log(name)
+    return json.loads(lines[-1])
+
+
+# ----------------------------------------------------------------------------- tests
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("broker_restart", [False, True], ids=["steady", "broker-restart"])
+@pytest.mark.asyncio
+async def test_fc_and_agents_over_mqtt(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path, broker_restart: bool
+) -> None:
+    store = tmp_path / "fc.sqlite"
+    async with emulated_fleet() as fleet, Observer(mqtt_broker.url) as obs:
+        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state")
+        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store))
+        delivered_before = 0
+        if broker_restart:
+            await obs.wait_for(
+                lambda: any(r.outcome == "delivered" for r in obs.of(DeliveryReport)),
+                "a first delivery",
+            )
+            await asyncio.to_thread(mqtt_broker.restart)
+            delivered_before = sum(1 for r in obs.of(DeliveryReport) if r.outcome == "delivered")
+        rc = await procs.wait(fc)
+        assert rc == 0, procs.log("fc")
+    m = fc_result(procs, "fc")
+    assert m["stopped_early"] is False
+    assert m["delivered"] > 0
+    assert m["orders"] == m["delivered"] + m["pending"]
+    orders = check_store(store, HOURS * 3600)
+    assert m["orders"] == len(orders)
+    assert sum(u["delivered"] for u in m["uavs"]) == m["delivered"]
+    check_reports(obs)
+    if broker_restart:
+        after = sum(1 for r in obs.of(DeliveryReport) if r.outcome == "delivered")
+        assert after > delivered_before, "no delivery after the broker restart"
+        with OrderStore(store) as st:
+            assert st.get_meta("origin_wall") is not None
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_fc_killed_and_restarted_resumes(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path
+) -> None:
+    store = tmp_path / "fc.sqlite"
+    async with emulated_fleet() as fleet, Observer(mqtt_broker.url) as obs:
+        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state")
+        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store))
+        await obs.wait_for(
+            lambda: any(r.outcome == "delivered" for r in obs.of(DeliveryReport)),
+            "a first delivery",
+        )
+        fc.kill()
+        assert await procs.wait(fc) == -signal.SIGKILL
+        with OrderStore(store) as st:
+            before = {s.order.order_id: s for s in st.load()}
+            origin = st.get_meta("origin_wall")
+        killed_at_s = (time.time() - origin) * SPEEDUP
+        await asyncio.sleep(1.0)  # reports published meanwhile wait in the FC's session
+        fc2 = procs.spawn("fc2", *fc_argv(mqtt_broker.url, store))
+        rc = await procs.wait(fc2)
+        assert rc == 0, procs.log("fc2")
+    m = fc_result(procs, "fc2")
+    orders = check_store(store, HOURS * 3600)
+    after = {s.order.order_id: s for s in orders}
+    assert set(before) <= set(after)
+    for oid, s in before.items():  # nothing delivered before the kill was forgotten
+        if s.status == "delivered":
+            assert after[oid].status == "delivered"
+            assert after[oid].delivered_s == s.delivered_s
+    assert m["orders"] == len(orders)
+    assert m["orders"] == m["delivered"] + m["pending"]
+    late_awards = [
+        t for s in orders for t, event, _ in s.history if event == "allocated" and t > killed_at_s
+    ]
+    assert late_awards, "no award after the restart"
+    check_reports(obs)
+
+
+@pytest.mark.asyncio
+async def test_orders_submitted_over_mqtt_and_file(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path
+) -> None:
+    import aiomqtt
+
+    store = tmp_path / "fc.sqlite"
+    orders_file = tmp_path / "orders.jsonl"
+    orders_file.write_text(
+        json.dumps({"distance_m": 1500, "mass_kg": 1.0, "request_id": "file-ok"})
+        + "\n"
+        + "this is not json\n"
+        + json.dumps({"distance_m": 1500, "mass_kg": -2, "request_id": "file-bad"})
+        + "\n"
+    )
+    async with Observer(mqtt_broker.url) as obs:
+        fc = procs.spawn(
+            "fc",
+            "fc",
+            "--mqtt",
+            mqtt_broker.url,
+            "--store",
+            str(store),
+            "--orders-file",
+            str(orders_file),
+            "--speedup",
+            "20",
+            "--hours",
+            "24",
+            "--json",
+            *EXPERIMENT,
+        )
+        await obs.bus.publish(OrderRequest(distance_m=2000, mass_kg=1.5, request_id="mq-ok"))
+        await obs.bus.publish(OrderRequest(distance_m=2000, mass_kg=1.5, request_id="mq-ok"))
+        await obs.bus.publish(OrderRequest(distance_m=99_999, mass_kg=1.0, request_id="mq-far"))
+        async with aiomqtt.Client(mqtt_broker.host, mqtt_broker.port) as raw:
+            await raw.publish("fleet/orders/submit", b'{"distance_m": -1, "mass_kg": 1}', qos=1)
+            await raw.publish("fleet/orders/submit", b"{broken", qos=1)
+            await raw.publish("fleet/orders/submit", b'{"mass_kg": 1, "colour": "red"}', qos=1)
+        with orders_file.open("a") as f:  # appended while running; a partial line waits
+            f.write(json.dumps({"distance_m": 3000, "mass_kg": 2.0}) + "\n")
+            f.write('{"distance_m": 2500, "mass_kg"')
+        await obs.wait_for(lambda: len(obs.of(OrderRejected)) >= 6, "six rejections")
+
+        def submitted() -> list[Any]:
+            with OrderStore(store) as st:
+                return [s for s in st.load() if s.source == "submitted"]
+
+        await obs.wait_for(lambda: len(submitted()) >= 3, "three submitted orders")
+        await asyncio.sleep(1.0)  # time for a wrong duplicate to show up
+        assert fc.poll() is None, procs.log("fc")
+        fc.send_signal(signal.SIGINT)
+        assert await procs.wait(fc) == 130, procs.log("fc")
+    rejected = obs.of(OrderRejected)
+    reasons = " | ".join(r.reason for r in rejected)
+    assert len(rejected) == 6, reasons
+    assert "not valid JSON" in reasons
+    assert "mass_kg must be >= 0" in reasons
+    assert "distance_m=99999" in reasons
+    assert "distance_m must be > 0" in reasons
+    assert "unknown fields ['colour']" in reasons
+    assert {r.request_id for r in rejected} >= {"file-bad", "mq-far"}
+    subs = submitted()
+    assert sorted(s.request_id for s in subs) == ["file-ok", "file:118", "mq-ok"] or (
+        len(subs) == 3 and {"file-ok", "mq-ok"} <= {s.request_id for s in subs}
+    )
+    m = fc_result(procs, "fc")
+    assert m["stopped_early"] is True
+    assert m["rejected_orders"] == 6
+
+
+def test_bad_flags_exit_2(tmp_path: Path) -> None:
+    from fleet_controller.cli import main
+
+    assert main(["fc", "--mqtt", "http://127.0.0.1:1"]) == 2
+    assert main(["fc", "--mqtt", "mqtt://127.0.0.1:1", "--speedup", "-3"]) == 2
+    argv = ["agent", "--mqtt", "mqtt://127.0.0.1:1", "--mavlink", "udpin:127.0.0.1:1"]
+    assert main([*argv, "--uav-id", "9", "--uavs", "3"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["agent", "--mqtt", "mqtt://127.0.0.1:1", "--mavlink", "udpin:127.0.0.1:1"])
+    assert exc.value.code == 2
