@@ -55,31 +55,13 @@ import aiomqtt
 
 from fleet_controller._exceptions import BusError, ConfigError
 from fleet_controller.bus import topic_filter, topic_for
-from fleet_controller.messages import (
-    Award,
-    Bid,
-    DeliveryReport,
-    Message,
-    OrderRejected,
-    OrderRequest,
-    TaskAnnouncement,
-    UavStatus,
-    message_from_dict,
-)
+from fleet_controller.messages import MESSAGE_TYPES, Message, message_from_dict
 
 __all__ = ["Backoff", "MqttBus", "MqttStats", "MqttSubscription", "MqttUrl", "parse_mqtt_url"]
 
 _log = logging.getLogger(__name__)
 
-ALL_KINDS: tuple[type[Message], ...] = (
-    TaskAnnouncement,
-    Bid,
-    Award,
-    DeliveryReport,
-    UavStatus,
-    OrderRequest,
-    OrderRejected,
-)
+ALL_KINDS: tuple[type[Message], ...] = MESSAGE_TYPES
 _JSON_CONSTANTS = {"NaN": math.nan, "Infinity": math.inf, "-Infinity": -math.inf}
 _AUTH_REFUSALS = frozenset({4, 5, 134, 135})  # MQTT 3.1.1 and 5 CONNACK codes
 
