@@ -515,10 +515,11 @@ class AgentService:
                     self._on_award(msg)
 
     async def _answer(self, task: TaskAnnouncement) -> None:
+        if self.agent.state is not UavState.WAIT:
+            return  # flying: the FC does not count on an answer
         ok, _ = self.available()
-        if not ok:
-            return
-        bid = self.agent.consider(task, self.soc())
+        # A waiting UAV always answers, so the FC never waits out its bid window for it.
+        bid = self.agent.consider(task, self.soc()) if ok else None
         if bid is None:
             bid = Bid(task_id=task.task_id, uav_id=self.uav_id, value=0.0, kind=BidKind.DECLINE)
         else:
@@ -542,8 +543,17 @@ class AgentService:
         self.current_order = award.order_id
         self._changed()
         self._mission = self._tg.create_task(
-            self._fly(award), name=f"fleet[uav-{self.uav_id:02d}].mission"
+            self._guarded(award), name=f"fleet[uav-{self.uav_id:02d}].mission"
         )
+
+    async def _guarded(self, award: Award) -> None:
+        """A mission that fails unexpectedly is reported, never takes the fleet down."""
+        try:
+            await self._fly(award)
+        except Exception as exc:
+            log.exception("UAV %d: mission for order %d failed", self.uav_id, award.order_id)
+            self.last_reason = f"mission failed: {exc!r}"
+            self._changed()
 
     async def run(self) -> None:
         """Run the agent until cancelled."""
