@@ -43,6 +43,14 @@ def _with_signals(main: Callable[[asyncio.Event], Awaitable[dict[str, Any]]]) ->
     return asyncio.run(wrapped())
 
 
+def _ready(what: str, run: Any) -> None:
+    print(
+        f"fleet {what}: ready on {run.bus.url} at sim {run.sim_time_s():.0f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def run_fc_command(args: argparse.Namespace) -> int:
     """Run ``fleet fc``."""
     from fleet_controller.split import run_fc
@@ -57,7 +65,12 @@ def run_fc_command(args: argparse.Namespace) -> int:
     )
     metrics = _with_signals(
         lambda stop: run_fc(
-            cfg, mqtt_url=args.mqtt, speedup=args.speedup, client_id=args.client_id, stop=stop
+            cfg,
+            mqtt_url=args.mqtt,
+            speedup=args.speedup,
+            client_id=args.client_id,
+            stop=stop,
+            on_start=lambda run: _ready("fc", run),
         )
     )
     if args.json:
@@ -91,6 +104,7 @@ def run_agent_command(args: argparse.Namespace) -> int:
             sysid=args.sysid,
             client_id=args.client_id,
             stop=stop,
+            on_start=lambda run: _ready(f"agent {args.uav_id}", run),
         )
     )
     print(json.dumps(result), flush=True)

@@ -57,6 +57,7 @@ from fleet_controller.messages import (
     OrderRejected,
     OrderRequest,
     TaskAnnouncement,
+    UavStatus,
 )
 from fleet_controller.mqtt import MqttBus, parse_mqtt_url
 from fleet_controller.runtime import AgentService, FcService
@@ -372,6 +373,10 @@ async def run_fc(
             persistent_session=True,
         )
         async with bus:
+            # Subscribed (SUBACK) before anything runs: from here on the broker keeps what
+            # is sent to the FC, and what arrives before the listener is held for it.
+            async with bus.subscribe(Bid, DeliveryReport, UavStatus, OrderRequest):
+                pass
             fc = SplitFcService(
                 fc_core,
                 bus,

@@ -84,6 +84,15 @@ class Procs:
             await asyncio.sleep(0.1)
         return p.returncode
 
+    async def wait_ready(self, name: str, timeout_s: float = HANG_S) -> None:
+        """Wait for the "ready" line of ``fleet fc``/``fleet agent`` (subscribed at the broker)."""
+        deadline = time.monotonic() + timeout_s
+        err = self.workdir / f"{name}.err"
+        while not err.exists() or ": ready on " not in err.read_text(errors="replace"):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"hang: {name} never got ready: {self.log(name)}")
+            await asyncio.sleep(0.1)
+
     async def stop_all(self) -> None:
         for p in self.procs:
             if p.poll() is None:
@@ -331,13 +340,14 @@ async def test_orders_submitted_over_mqtt_and_file(
 
     store = tmp_path / "fc.sqlite"
     orders_file = tmp_path / "orders.jsonl"
-    orders_file.write_text(
+    initial = (
         json.dumps({"distance_m": 1500, "mass_kg": 1.0, "request_id": "file-ok"})
         + "\n"
         + "this is not json\n"
         + json.dumps({"distance_m": 1500, "mass_kg": -2, "request_id": "file-bad"})
         + "\n"
     )
+    orders_file.write_text(initial)
     async with Observer(mqtt_broker.url) as obs:
         fc = procs.spawn(
             "fc",
@@ -355,6 +365,7 @@ async def test_orders_submitted_over_mqtt_and_file(
             "--json",
             *EXPERIMENT,
         )
+        await procs.wait_ready("fc")
         await obs.bus.publish(OrderRequest(distance_m=2000, mass_kg=1.5, request_id="mq-ok"))
         await obs.bus.publish(OrderRequest(distance_m=2000, mass_kg=1.5, request_id="mq-ok"))
         await obs.bus.publish(OrderRequest(distance_m=99_999, mass_kg=1.0, request_id="mq-far"))
@@ -386,8 +397,9 @@ async def test_orders_submitted_over_mqtt_and_file(
     assert "unknown fields ['colour']" in reasons
     assert {r.request_id for r in rejected} >= {"file-bad", "mq-far"}
     subs = submitted()
-    assert sorted(s.request_id for s in subs) == ["file-ok", "file:118", "mq-ok"] or (
-        len(subs) == 3 and {"file-ok", "mq-ok"} <= {s.request_id for s in subs}
+    # the duplicate "mq-ok" is taken once; a line without an id is named by its offset
+    assert sorted(s.request_id for s in subs) == sorted(
+        ["file-ok", "mq-ok", f"file:{len(initial.encode())}"]
     )
     m = fc_result(procs, "fc")
     assert m["stopped_early"] is True
