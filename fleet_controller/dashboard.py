@@ -32,6 +32,7 @@ from rich.table import Table
 from rich.text import Text
 
 from fleet_controller.agent import UavState
+from fleet_controller.vehicles import LandedState
 
 if TYPE_CHECKING:
     from fleet_controller.live import LiveRun
@@ -120,6 +121,8 @@ def _link_text(s: AgentService) -> Text:
     t = Text("ok ", style="green")
     t.append("armed " if st.armed else "disarmed ", style="bold" if st.armed else "dim")
     t.append(st.mode or "?")
+    if st.landed is not LandedState.ON_GROUND:
+        t.append(f" {st.landed.value}", style="cyan")
     if st.emergency:
         t.append(" EMERGENCY", style="bold red")
     return t
