@@ -42,6 +42,7 @@ import json
 import logging
 import math
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -451,6 +452,8 @@ class SplitAgentService(AgentService):
         super().__init__(*args, **kwargs)
         self.resync_wall_s = resync_wall_s
         self.synced = False
+        self.recent_reports: deque[DeliveryReport] = deque(maxlen=8)
+        self._last_task_id: int | None = None
 
     def sync_clock(self, fc_time_s: float) -> None:
         """Align the clock with an FC sim time seen now (only while waiting at the FC)."""
@@ -464,7 +467,21 @@ class SplitAgentService(AgentService):
             self._offset += delta
         self.synced = True
 
+    async def _report(self, order_id: int, outcome: str, t: float) -> None:
+        self.recent_reports.append(
+            DeliveryReport(order_id=order_id, uav_id=self.uav_id, outcome=outcome, time_s=t)
+        )
+        await super()._report(order_id, outcome, t)
+
     async def _answer(self, task: TaskAnnouncement) -> None:
+        # A gap in the task ids means a new FC incarnation or messages lost with a broker:
+        # the FC may have missed our last reports (received but not yet processed when it
+        # was killed). Sending them again before the answer lets it see them before the
+        # bid that would make it take back an order we did fly; it drops duplicates.
+        if self._last_task_id is None or task.task_id != self._last_task_id + 1:
+            for r in self.recent_reports:
+                await self.bus.publish(r)
+        self._last_task_id = task.task_id
         self.sync_clock(task.time_s)
         await super()._answer(task)
 
@@ -481,11 +498,7 @@ async def _report_unfinished(service: AgentService) -> None:
         outcome = "returned"
     else:
         return
-    await service.bus.publish(
-        DeliveryReport(
-            order_id=order, uav_id=service.uav_id, outcome=outcome, time_s=service.clock.now()
-        )
-    )
+    await service._report(order, outcome, service.clock.now())
 
 
 async def run_agent(

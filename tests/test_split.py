@@ -277,8 +277,13 @@ async def test_fc_and_agents_over_mqtt(
             delivered_before = sum(1 for r in obs.of(DeliveryReport) if r.outcome == "delivered")
         rc = await procs.wait(fc)
         assert rc == 0, procs.log("fc")
+        await procs.stop_all()  # SIGTERM: each agent lands and prints its counts
     m = fc_result(procs, "fc")
     assert m["stopped_early"] is False
+    for u in m["uavs"]:  # what each agent did is what the FC recorded
+        agent = fc_result(procs, f"agent{u['uav_id']}")
+        assert (agent["delivered"], agent["aborted"]) == (u["delivered"], u["aborted"])
+        assert agent["airborne_at_end"] == []
     assert m["delivered"] > 0
     assert m["orders"] == m["delivered"] + m["pending"]
     orders = check_store(store, HOURS * 3600)
