@@ -388,6 +388,12 @@ class AgentService:
         Flight altitude above home.
     approach_alt_m : float, default 2
         Height above home at the end of the (descending) flight home, before landing.
+    descent_rate_m_s : float, default 1.5
+        The vehicle's landing descent rate (used for the landing reserve).
+    landing_reserve : bool, default True
+        Abort once the SoC reaches ``xi * SoC_takeoff`` plus the energy of landing
+        (:meth:`landing_reserve_s` at the observed discharge rate); False: exactly at
+        ``xi * SoC_takeoff``, the paper's rule, with nothing left for the landing.
     delivery_radius_m : float, default 0
         The parcel is delivered this far short of the destination.
     state_path : path, optional
@@ -405,6 +411,8 @@ class AgentService:
         *,
         cruise_alt_m: float = 10.0,
         approach_alt_m: float = 2.0,
+        descent_rate_m_s: float = 1.5,
+        landing_reserve: bool = True,
         delivery_radius_m: float = 0.0,
         arrive_tolerance_m: float = 2.0,
         state_path: str | Path | None = None,
@@ -418,6 +426,10 @@ class AgentService:
         self.clock = clock
         self.cruise_alt_m = cruise_alt_m
         self.approach_alt_m = approach_alt_m
+        self.descent_rate_m_s = descent_rate_m_s
+        self.landing_reserve = landing_reserve
+        #: The SoC at which the current flight aborts (``xi * SoC_takeoff`` + landing reserve)
+        self.abort_threshold_percent: float | None = None
         self.delivery_radius_m = delivery_radius_m
         self.arrive_tolerance_m = arrive_tolerance_m
         self.state_path = Path(state_path) if state_path else None
@@ -667,6 +679,18 @@ class AgentService:
         self._target = (lat, lon)
         await v.goto(lat, lon, self.cruise_alt_m)
 
+    def landing_reserve_s(self) -> float:
+        """Flight time kept in reserve for landing when the abort threshold is set.
+
+        The paper's return budget (``xi * SoC_takeoff``) pays for the flight home, not for
+        the last metres down or for the agent's reaction time, which a physical vehicle
+        needs on top: descending from ``approach_alt_m``, 2 s, and 10 ms of wall-clock
+        latency at the current speedup. 0 with ``landing_reserve=False`` (the exact rule).
+        """
+        if not self.landing_reserve:
+            return 0.0
+        return self.approach_alt_m / self.descent_rate_m_s + 2.0 + 0.01 * self.clock.speedup
+
     def _vehicle_to_clock(self, t_vehicle: float, seen_now: bool) -> float:
         """Map a vehicle timestamp to our clock.
 
@@ -687,6 +711,7 @@ class AgentService:
         straight at a constant ground speed), so each is acted on at its own moment.
         """
         v = self.vehicle
+        base_threshold = threshold
         trend = LinearTrend()
         # Samples from before this leg (e.g. taken on the ground while charging) would bend
         # the fitted discharge line: only what arrives from now on counts.
@@ -706,6 +731,10 @@ class AgentService:
                 if fresh:
                     seen_b = b.time_s
                     trend.add(b.time_s, b.soc_percent)
+                    slope = trend.slope()
+                    if base_threshold is not None and slope is not None and slope < 0:
+                        threshold = base_threshold + self.landing_reserve_s() * -slope
+                    self.abort_threshold_percent = threshold
                     if b.soc_percent <= threshold:
                         return "aborted", now
                 tc = trend.time_at(threshold)

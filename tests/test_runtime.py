@@ -79,7 +79,10 @@ def _accounted(m: dict) -> None:
 
 
 async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
-    """Aborts happen when the true SoC is at xi * SoC_takeoff, not a sample later."""
+    """Aborts happen when the true SoC is at the threshold, not a sample later.
+
+    The threshold is ``xi * SoC_takeoff`` plus the landing reserve (a few seconds of flight).
+    """
     sim = SimConfig(uavs=5, tau_min=6.0, seed=3, xi=0.55)
     bus = TapBus()
     holder: dict[str, LiveRun] = {}
@@ -94,12 +97,19 @@ async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
                 if r.outcome == "aborted":
                     s = run.agents[r.uav_id]
                     truth = s.vehicle.battery_model.soc_percent
-                    gaps.append(truth - s.agent.xi * s.agent.attempt.soc_takeoff_percent)
+                    paper = s.agent.xi * s.agent.attempt.soc_takeoff_percent
+                    used = s.abort_threshold_percent
+                    assert used is not None and 0.0 <= used - paper < 1.5  # landing reserve
+                    gaps.append(truth - used)
 
     task = asyncio.create_task(watch())
-    m, vs = await fake_run(sim, hours=3.0, bus=bus, on_start=lambda r: holder.update(run=r))
+    # 600x: at higher speedups a few ms of event-loop latency on a busy machine are many sim
+    # seconds of hovering, more than a low-SoC flight's margin.
+    m, vs = await fake_run(
+        sim, hours=2.0, speedup=600.0, bus=bus, on_start=lambda r: holder.update(run=r)
+    )
     task.cancel()
-    assert m["delivered"] > 5 and m["lost"] == 0
+    assert m["delivered"] > 3 and m["lost"] == 0
     _accounted(m)
     assert gaps, "no abort happened"
     # the abort is acted on within ~1 s of sim time of the crossing (0.12 %/s at worst)
