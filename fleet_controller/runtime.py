@@ -396,6 +396,9 @@ class AgentService:
         ``xi * SoC_takeoff``, the paper's rule, with nothing left for the landing.
     delivery_radius_m : float, default 0
         The parcel is delivered this far short of the destination.
+    fault_cooldown_s : float, default 1800
+        After a take-off that failed (a command refused or never acknowledged), the UAV
+        stays out of auctions this long (sim s) and says why in its status.
     state_path : path, optional
         The policy is saved here after every update and loaded at start.
     status_period_s : float, default 1
@@ -413,6 +416,7 @@ class AgentService:
         approach_alt_m: float = 2.0,
         descent_rate_m_s: float = 1.5,
         landing_reserve: bool = True,
+        fault_cooldown_s: float = 1800.0,
         delivery_radius_m: float = 0.0,
         arrive_tolerance_m: float = 2.0,
         state_path: str | Path | None = None,
@@ -428,6 +432,7 @@ class AgentService:
         self.approach_alt_m = approach_alt_m
         self.descent_rate_m_s = descent_rate_m_s
         self.landing_reserve = landing_reserve
+        self.fault_cooldown_s = fault_cooldown_s
         #: The SoC at which the current flight aborts (``xi * SoC_takeoff`` + landing reserve)
         self.abort_threshold_percent: float | None = None
         self.delivery_radius_m = delivery_radius_m
@@ -447,6 +452,7 @@ class AgentService:
         self._offset = math.inf
         self._target = (0.0, 0.0)
         self._anchor: tuple[float, float] | None = None
+        self._fault_until = -math.inf
         if self.state_path is not None and self.state_path.exists():
             self._load_policy()
 
@@ -479,6 +485,8 @@ class AgentService:
         st = self.vehicle.status
         if self.agent.state is not UavState.WAIT:
             return False, ""
+        if self.clock.now() < self._fault_until:
+            return False, self.last_reason
         if not st.connected:
             return False, "vehicle link lost (no heartbeat)"
         if st.emergency:
@@ -640,6 +648,8 @@ class AgentService:
             await self._report(award.order_id, "released", self.clock.now())
             self.current_order = None
             self.last_reason = f"take-off failed: {exc}"
+            # Stand down for a while: a vehicle that does not obey would win again at once.
+            self._fault_until = self.clock.now() + self.fault_cooldown_s
             with contextlib.suppress(LinkError):
                 await v.land()
             self._changed()

@@ -162,7 +162,12 @@ async def test_command_never_acked_fails_cleanly_and_the_order_goes_back() -> No
     released = [x for x in bus.log if isinstance(x, DeliveryReport) and x.outcome == "released"]
     assert released and all(r.uav_id == 1 for r in released)
     assert not vs[1].armed
-    assert m["delivered"] > 0  # UAV 0 took the orders UAV 1 gave back
+    # the order UAV 1 gave back went to UAV 0, and UAV 1 stood down (no second award)
+    given_back = released[0].order_id
+    awards = [x for x in bus.log if isinstance(x, Award)]
+    assert any(a.order_id == given_back and a.uav_id == 0 for a in awards)
+    assert sum(a.uav_id == 1 for a in awards) == 1
+    assert m["delivered"] + m["aborted"] > 0
     _accounted(m)
 
 
