@@ -159,16 +159,8 @@ class FcService:
     # -- orders ------------------------------------------------------------------------
 
     def _persist(self, order_id: int) -> None:
-        if self.store is None:
-            return
-        r = self.fc.records[order_id]
-        self.store.set_status(
-            order_id,
-            r.status,
-            uav_id=r.uav_id,
-            attempts=r.attempts,
-            delivered_s=r.delivered_s,
-        )
+        if self.store is not None:  # status, UAV, attempts, delivery time and history
+            self.store.save(self.fc.records[order_id])
 
     def _reveal_arrivals(self, now: float) -> None:
         n = self.arrival.size
@@ -181,12 +173,13 @@ class FcService:
                 mass_kg=float(self.mass[k]),
                 bearing_deg=float(self.bearing[k]),
             )
-            if order.order_id not in self.fc.records:
-                if self.store is not None:
-                    self.store.add(order, source="generated")
-                self.fc.add_order(order)
             self.next_generated += 1
-            if self.store is not None:
+            cursor = {"next_generated": self.next_generated}
+            if order.order_id not in self.fc.records:
+                if self.store is not None:  # the order and the cursor in one commit
+                    self.store.add(order, source="generated", meta=cursor)
+                self.fc.add_order(order)
+            elif self.store is not None:
                 self.store.set_meta("next_generated", self.next_generated)
 
     async def submit(self, request: OrderRequest | dict[str, Any]) -> int | None:
@@ -210,9 +203,13 @@ class FcService:
             mass_kg=req.mass_kg,
             bearing_deg=req.bearing_deg,
         )
-        if self.store is not None:
-            self.store.add(order, source="submitted")
-            self.store.set_meta("next_submitted_id", self.next_submitted_id)
+        if self.store is not None:  # the order and the id counter in one commit
+            self.store.add(
+                order,
+                source="submitted",
+                request_id=req.request_id,
+                meta={"next_submitted_id": self.next_submitted_id},
+            )
         self.fc.add_order(order)
         return oid
 
