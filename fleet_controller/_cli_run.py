@@ -13,7 +13,7 @@ from typing import Any
 from fleet_controller._cli_sim import add_config_arguments, config_from_args, format_summary
 from fleet_controller.live import LIVE_DEFAULT_XI, LiveConfig, LiveRun, run_live
 
-__all__ = ["register"]
+__all__ = ["print_result", "register"]
 
 
 def _live_config(args: argparse.Namespace) -> LiveConfig:
@@ -94,8 +94,12 @@ def run(args: argparse.Namespace) -> int:
     """Run ``fleet run``."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     cfg = _live_config(args)
-    metrics = asyncio.run(_main(cfg, args))
-    if args.json:
+    return print_result(asyncio.run(_main(cfg, args)), as_json=args.json)
+
+
+def print_result(metrics: dict[str, Any], *, as_json: bool) -> int:
+    """Print a run's metrics (JSON or the summary table); the exit status (130 if stopped)."""
+    if as_json:
         json.dump(metrics, sys.stdout)
         sys.stdout.write("\n")
     else:
@@ -104,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
             print("  stopped early (interrupted)")
         if metrics.get("airborne_at_end"):
             print(f"  STILL IN THE AIR: UAVs {metrics['airborne_at_end']}")
+    sys.stdout.flush()
     return 130 if metrics.get("stopped_early") else 0
 
 

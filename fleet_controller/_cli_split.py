@@ -11,7 +11,8 @@ import sys
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-from fleet_controller._cli_sim import add_config_arguments, config_from_args, format_summary
+from fleet_controller._cli_run import print_result
+from fleet_controller._cli_sim import add_config_arguments, config_from_args
 from fleet_controller.live import LIVE_DEFAULT_XI
 from fleet_controller.mqtt import parse_mqtt_url
 
@@ -73,15 +74,7 @@ def run_fc_command(args: argparse.Namespace) -> int:
             on_start=lambda run: _ready("fc", run),
         )
     )
-    if args.json:
-        json.dump(metrics, sys.stdout)
-        sys.stdout.write("\n")
-    else:
-        print(format_summary(metrics))
-        if metrics.get("stopped_early"):
-            print("  stopped early (interrupted)")
-    sys.stdout.flush()
-    return 130 if metrics.get("stopped_early") else 0
+    return print_result(metrics, as_json=args.json)
 
 
 def run_agent_command(args: argparse.Namespace) -> int:
