@@ -74,8 +74,22 @@ def test_fleet_run_json_tlog_and_inspect(tmp_path) -> None:
 
 
 def test_ctrl_c_stops_cleanly_and_prints_the_summary() -> None:
+    """The ArduPilot personality (GUIDED before arming and take-off), stopped by Ctrl-C."""
     p = subprocess.Popen(
-        [*FLEET, "run", "--vehicles", "3", "--hours", "100", "--speedup", "300", "--tau", "3"],
+        [
+            *FLEET,
+            "run",
+            "--vehicles",
+            "3",
+            "--hours",
+            "100",
+            "--speedup",
+            "300",
+            "--tau",
+            "3",
+            "--autopilot",
+            "ardupilot",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -8,6 +8,7 @@ from contextlib import AsyncExitStack
 
 import pytest
 
+from fleet_controller.agent import UavState
 from fleet_controller.bus import InProcessBus
 from fleet_controller.clock import ScaledClock
 from fleet_controller.config import SimConfig
@@ -208,3 +209,21 @@ async def test_bad_submitted_orders_are_rejected_with_a_reason(tmp_path) -> None
     reasons = " ".join(r.reason for r in rejected)
     assert "distance_m" in reasons and "mass_kg" in reasons
     assert m["orders"] >= 2  # the generated one at t = 0 and the good submitted one
+
+
+async def test_reservations_fly_in_the_loop_and_never_hold_a_parcel_forever() -> None:
+    """Sec. 5.4 in the runtime: reservation awards, then take-off or release, never stuck."""
+    sim = SimConfig(uavs=4, tau_min=3.0, seed=7, xi=0.55, strategy="reservation")
+    bus = TapBus()
+    holder: dict[str, LiveRun] = {}
+    m, _ = await fake_run(sim, hours=2.0, bus=bus, on_start=lambda r: holder.update(run=r))
+    reserved = [x for x in bus.log if isinstance(x, Award) and x.kind == "reservation"]
+    assert reserved, "no reservation was won"
+    run = holder["run"]
+    end_s = m["sim_hours"] * 3600.0
+    flown = {x.order_id for x in bus.log if isinstance(x, DeliveryReport)}
+    assert any(a.order_id in flown for a in reserved)  # reserved parcels do get flown
+    for s in run.agents:  # nobody still waits for a reservation past its deadline
+        if s.agent.state is UavState.PREPARE:
+            assert s.agent.reserved_until_s >= end_s - 120.0
+    _accounted(m)
