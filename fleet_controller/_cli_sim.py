@@ -96,6 +96,10 @@ def config_from_args(args: argparse.Namespace, **extra: Any) -> SimConfig:
     return SimConfig.from_mapping(over, preset=args.preset)
 
 
+def _span(hours: float) -> str:
+    return f"{hours / 24:.4g} days" if hours >= 48 else f"{hours:.3g} h"
+
+
 def format_summary(m: dict[str, Any]) -> str:
     """A readable table of one run's metrics."""
     c = m["config"]
@@ -105,7 +109,7 @@ def format_summary(m: dict[str, Any]) -> str:
 
     lines = [
         f"strategy {c['strategy']}  tau {c['tau_min']:g} min  {c['uavs']} UAVs  "
-        f"{m['sim_hours'] / 24:g} days  seed {c['seed']}  preset {c['preset']}",
+        f"{_span(m['sim_hours'])}  seed {c['seed']}  preset {c['preset']}",
         "",
         f"  {'orders':<28}{m['orders']:>10}",
         f"  {'delivered':<28}{m['delivered']:>10}",
