@@ -52,6 +52,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # e.g. ``fleet sim | head``: the reader left, nothing to say
+        sys.stderr.close()
+        return 0
     except ValueError as exc:  # bad configuration values found after parsing
         print(f"fleet {args.command}: error: {exc}", file=sys.stderr)
         return 2
