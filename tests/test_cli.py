@@ -1,0 +1,77 @@
+"""The ``fleet`` command: bad input exits 2 naming the value; the README's commands."""
+
+from __future__ import annotations
+
+import builtins
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fleet_controller.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+FLEET = [sys.executable, "-m", "fleet_controller.cli"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "word"),
+    [
+        (["sim", "--tau", "-1"], "tau_min"),
+        (["sim", "--strategy", "best-guess"], "best-guess"),
+        (["sim", "--mass-range", "5,1"], "mass range reversed"),
+        (["sim", "--distance-range", "6000,1000"], "distance range reversed"),
+        (["sim", "--strategy", "threshold-120"], "threshold-120"),
+        (["sim", "--xi", "1.5"], "xi"),
+        (["sim", "--config", "/nonexistent.toml"], "/nonexistent.toml"),
+        (["run", "--speedup", "0"], "speedup"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_value(argv, word, capsys) -> None:
+    assert main(argv) == 2
+    assert word in capsys.readouterr().err
+
+
+def test_bad_toml_key_is_named(tmp_path, capsys) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text("uavs = 3\nnot_a_field = 1\n")
+    assert main(["sim", "--config", str(f)]) == 2
+    assert "not_a_field" in capsys.readouterr().err
+
+
+def test_sim_json_has_the_documented_keys() -> None:
+    out = subprocess.run(
+        [*FLEET, "sim", "--weeks", "0.02", "--json"], capture_output=True, text=True, check=True
+    )
+    d = json.loads(out.stdout)
+    for key in ("orders", "delivered", "aborted", "lost", "backlog_age_h_by_week", "config"):
+        assert key in d
+    assert len(d["config"]["soh"]) == 25
+
+
+def test_a_command_whose_optional_dependency_is_missing_says_so(monkeypatch, capsys) -> None:
+    real = builtins.__import__
+
+    def fake(name, *args, **kwargs):
+        if name.startswith("pyarrow"):
+            raise ModuleNotFoundError("No module named 'pyarrow'", name="pyarrow")
+        return real(name, *args, **kwargs)
+
+    import fleet_controller
+
+    names = ("sweep", "_sweep_records", "_sweep_exec", "report", "_report_figures")
+    for name in names:  # forget them (module and package attribute) so they import anew
+        monkeypatch.delitem(sys.modules, f"fleet_controller.{name}", raising=False)
+        monkeypatch.delattr(fleet_controller, name, raising=False)
+    monkeypatch.setattr(builtins, "__import__", fake)
+    assert main(["sweep"]) == 2
+    assert "ready-bid-go[sweep]" in capsys.readouterr().err
+
+
+def test_readme_opens_with_the_two_commands_and_ci_runs_the_test_one() -> None:
+    lines = [ln for ln in (ROOT / "README.md").read_text().splitlines() if ln.startswith("python3")]
+    main_job, tests = (ln.split("#")[0].strip() for ln in lines[:2])
+    assert "fleet run" in main_job and "pytest" in tests
+    assert tests in (ROOT / ".ci" / "run").read_text()
