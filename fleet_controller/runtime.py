@@ -615,10 +615,11 @@ class AgentService:
             async for _ in self.vehicle.position_samples():
                 return
 
+        name = f"fleet[uav-{self.uav_id:02d}].wait"
         tasks = [
-            asyncio.ensure_future(sample()),
-            asyncio.ensure_future(position()),
-            asyncio.ensure_future(self.clock.sleep_until(t_s)),
+            asyncio.create_task(sample(), name=f"{name}.battery"),
+            asyncio.create_task(position(), name=f"{name}.position"),
+            asyncio.create_task(self.clock.sleep_until(t_s), name=f"{name}.clock"),
         ]
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
