@@ -17,7 +17,7 @@ import sys
 
 CHILD = r"""
 import json, resource, sys, time
-from fleet_controller.config import SimConfig
+from fleet_controller.core.config import SimConfig
 from fleet_controller.sim import Simulation
 cfg = SimConfig.from_mapping(json.loads(sys.argv[1]))
 w, c = time.perf_counter(), time.process_time()

@@ -26,8 +26,14 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from fleet_controller.config import SimConfig
-from fleet_controller.sweep import PAPER_STRATEGIES, PAPER_TAUS, SweepSpec, load_records, run_sweep
+from fleet_controller.core.config import SimConfig
+from fleet_controller.experiments.sweep import (
+    PAPER_STRATEGIES,
+    PAPER_TAUS,
+    SweepSpec,
+    load_records,
+    run_sweep,
+)
 
 TAUS = PAPER_TAUS
 STRATEGIES = PAPER_STRATEGIES

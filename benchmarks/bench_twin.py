@@ -19,8 +19,8 @@ import resource
 import statistics
 import time
 
-from fleet_controller.config import SimConfig
-from fleet_controller.live import LiveConfig, run_live
+from fleet_controller.core.config import SimConfig
+from fleet_controller.runtime.live import LiveConfig, run_live
 from fleet_controller.sim import run_trial
 
 

@@ -2,7 +2,7 @@
 
 *Covers:*
 
-- :func:`fleet_controller.live.run_live`: a fulfilment centre (FC) and one bidding agent
+- :func:`fleet_controller.runtime.live.run_live`: a fulfilment centre (FC) and one bidding agent
   per UAV on the in-process bus, flying vehicles over real MAVLink (UDP on 127.0.0.1)
 - the embedded emulator (:mod:`mav_sim`), whose batteries follow the energy model and
   whose state of health (SoH) the agents never see
@@ -32,8 +32,8 @@ import asyncio
 import signal
 from typing import Any
 
-from fleet_controller.config import SimConfig
-from fleet_controller.live import LIVE_DEFAULT_XI, LiveConfig, run_live
+from fleet_controller.core.config import SimConfig
+from fleet_controller.runtime.live import LIVE_DEFAULT_XI, LiveConfig, run_live
 
 RANDOM_SEED = 42  # orders, SoH and initial policies all follow from it
 VEHICLES = 6  # UAVs at the fulfilment centre

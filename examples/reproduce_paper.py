@@ -21,9 +21,9 @@ import argparse
 import time
 from collections.abc import Sequence
 
-from fleet_controller.config import SimConfig
-from fleet_controller.report import build_report
-from fleet_controller.sweep import PAPER_STRATEGIES, PAPER_TAUS, SweepSpec, run_sweep
+from fleet_controller.core.config import SimConfig
+from fleet_controller.experiments.report import build_report
+from fleet_controller.experiments.sweep import PAPER_STRATEGIES, PAPER_TAUS, SweepSpec, run_sweep
 
 TAUS = PAPER_TAUS
 STRATEGIES = PAPER_STRATEGIES

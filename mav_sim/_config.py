@@ -7,7 +7,13 @@ from dataclasses import dataclass, field, fields
 
 from energy import EnergyParams
 
-__all__ = ["AUTOPILOTS", "EmulatorConfig", "TelemetryRates"]
+__all__ = [
+    "ARDUPILOT_DEFAULT_RATES",
+    "AUTOPILOTS",
+    "PX4_DEFAULT_RATES",
+    "EmulatorConfig",
+    "TelemetryRates",
+]
 
 AUTOPILOTS: tuple[str, ...] = ("px4", "ardupilot")
 
@@ -25,12 +31,18 @@ def _check_positive(name: str, value: float, *, allow_zero: bool = False) -> Non
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TelemetryRates:
-    """Default wall-clock rates (Hz) of the messages every vehicle streams unprompted.
+    """Wall-clock rates (Hz) of the messages every vehicle streams unprompted.
 
-    Rates are wall clock whatever the speedup: at ``speedup=100`` a 5 Hz position stream
-    still arrives 5 times per wall second, and each message carries state advanced by
-    20 sim seconds. A rate of 0 disables the stream (except HEARTBEAT, which must be at
-    least 1 Hz because MAVSDK's 3 s link timeout is wall clock). SET_MESSAGE_INTERVAL
+    Without explicit rates a vehicle streams what its real autopilot streams: the PX4
+    personality everything below (and HOME_POSITION at 0.5 Hz), the ArduPilot personality
+    only HEARTBEAT (ArduPilot SITL sends nothing else on SERIAL0 until a stream is
+    requested, see :data:`ARDUPILOT_DEFAULT_RATES`).
+
+    Rates are wall clock whatever the speedup (real SITL counts them in sim time): at
+    ``speedup=100`` a 5 Hz position stream still arrives 5 times per wall second, and each
+    message carries state advanced by 20 sim seconds. A rate of 0 disables the stream
+    (except HEARTBEAT, which must be at least 1 Hz because MAVSDK's 3 s link timeout is
+    wall clock). SET_MESSAGE_INTERVAL
     changes a vehicle's rates at run time, up to ``max_rate_hz``.
     """
 
@@ -58,6 +70,18 @@ class TelemetryRates:
                 )
 
 
+#: What ArduPilot SITL streams on a serial port before anything is requested.
+ARDUPILOT_DEFAULT_RATES = TelemetryRates(
+    global_position_int_hz=0.0,
+    sys_status_hz=0.0,
+    battery_status_hz=0.0,
+    extended_sys_state_hz=0.0,
+    system_time_hz=0.0,
+)
+#: What PX4 SITL streams unprompted (the messages the emulator knows).
+PX4_DEFAULT_RATES = TelemetryRates(home_position_hz=0.5)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class EmulatorConfig:
     """Everything an :class:`~mav_sim.EmulatedFleet` needs; validated when built.
@@ -70,6 +94,10 @@ class EmulatorConfig:
         Personality: HEARTBEAT.autopilot, custom_mode encoding, takeoff convention, params.
     base_port : int, default 14540
         SITL layout: vehicle ``i`` sends to ``host:(base_port + i)`` from its own socket.
+    tcp_port : int or None, default None
+        ArduPilot SITL layout instead of UDP: vehicle ``i`` serves MAVLink on TCP
+        ``host:(tcp_port + 10 i)`` (SERIAL0) and ``tcp_port + 10 i + 2`` (SERIAL1), one
+        client per port at a time, like ``arducopter -I i``. Overrides ``port``.
     port : int or None, default None
         Shared-link layout: every vehicle sends to ``host:port`` (told apart by sysid).
         Overrides ``base_port``.
@@ -87,16 +115,22 @@ class EmulatorConfig:
         SoC of every battery at start.
     home_lat_deg, home_lon_deg, home_alt_m : float
         The FC (home of every vehicle); ``home_alt_m`` is AMSL.
-    rates : TelemetryRates
-        Default wall-clock telemetry rates.
+    rates : TelemetryRates or None
+        Default wall-clock telemetry rates; None: what the personality's real autopilot
+        streams unprompted.
     climb_rate_m_s, descent_rate_m_s : float, default 2.5 and 1.5
         Vertical speeds (ArduPilot's WPNAV_SPEED_UP / _DN defaults). Cruise speed is
-        ``energy.speed_m_s`` (Table 1). Power is hover power whatever the motion.
-    gcs_failsafe_timeout_s : float or None, default 5
-        Wall seconds without a GCS HEARTBEAT (after one was seen) before a flying vehicle
-        returns to launch; None disables the failsafe.
-    auto_disarm_s : float, default 10
-        Wall seconds an armed vehicle waits on the ground for a takeoff before disarming.
+        ``energy.EnergyParams.speed_m_s`` (Table 1). Power is hover power whatever the motion.
+    gcs_failsafe_timeout_s : float or None, default None
+        None: the personality's GCS-loss failsafe with its real defaults (disabled:
+        ``FS_GCS_ENABLE 0`` / ``NAV_DLL_ACT 0``; a PARAM_SET enables it). A number enables
+        it (RTL) with that timeout in sim seconds.
+    auto_disarm_s : float or None, default None
+        Sim seconds an armed vehicle waits on the ground for a take-off before it disarms
+        (``DISARM_DELAY`` / ``COM_DISARM_PRFLT``); None: the real default, 10 s.
+    boot_s : float or None, default None
+        Sim seconds after start before a vehicle can arm (GPS fix, EKF, heading); None:
+        what its real autopilot needs (ArduPilot 41.5 s, PX4 4.5 s).
     signing_key : bytes or None
         32-byte MAVLink 2 signing key; when set, unsigned commands are ignored and counted.
     tlog_path : str or None
@@ -105,12 +139,17 @@ class EmulatorConfig:
         Physical constants (Table 1 by default).
     sysid_base : int, default 1
         System id of vehicle 0.
+    params : tuple of (str, float), default ()
+        Parameter values every vehicle starts with, as a SITL ``--defaults`` file sets
+        them (e.g. ``(("COM_LOW_BAT_ACT", 0.0),)``); a name the personality does not have
+        is a ValueError when the fleet is made.
     """
 
     n_vehicles: int = 1
     autopilot: str = "px4"
     base_port: int = 14540
     port: int | None = None
+    tcp_port: int | None = None
     host: str = "127.0.0.1"
     speedup: float = 1.0
     seed: int = 0
@@ -120,15 +159,17 @@ class EmulatorConfig:
     home_lat_deg: float = DEFAULT_HOME[0]
     home_lon_deg: float = DEFAULT_HOME[1]
     home_alt_m: float = DEFAULT_HOME[2]
-    rates: TelemetryRates = field(default_factory=TelemetryRates)
+    rates: TelemetryRates | None = None
     climb_rate_m_s: float = 2.5
     descent_rate_m_s: float = 1.5
-    gcs_failsafe_timeout_s: float | None = 5.0
-    auto_disarm_s: float = 10.0
+    gcs_failsafe_timeout_s: float | None = None
+    auto_disarm_s: float | None = None
+    boot_s: float | None = None
     signing_key: bytes | None = None
     tlog_path: str | None = None
     energy: EnergyParams = field(default_factory=EnergyParams)
     sysid_base: int = 1
+    params: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.n_vehicles, bool) or not isinstance(self.n_vehicles, int):
@@ -137,9 +178,25 @@ class EmulatorConfig:
             raise ValueError(f"n_vehicles must be >= 1, got {self.n_vehicles!r}")
         if self.autopilot not in AUTOPILOTS:
             raise ValueError(f"autopilot must be one of {AUTOPILOTS}, got {self.autopilot!r}")
+        if isinstance(self.params, dict):
+            object.__setattr__(self, "params", tuple(self.params.items()))
+        for item in self.params:
+            ok = isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str)
+            value = item[1] if ok else None
+            if not (
+                ok
+                and isinstance(value, int | float)
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+            ):
+                raise ValueError(f"params must be (name, finite number) pairs, got {item!r}")
         if not 1 <= self.sysid_base <= 250:
             raise ValueError(f"sysid_base must be in [1, 250], got {self.sysid_base!r}")
-        if self.port is not None:
+        if self.tcp_port is not None:
+            _check_port("tcp_port", self.tcp_port)
+            last = self.tcp_port + 10 * (self.n_vehicles - 1) + 2
+            _check_port("tcp_port + 10 (n_vehicles - 1) + 2", last)
+        elif self.port is not None:
             _check_port("port", self.port)
             if self.sysid_base + self.n_vehicles - 1 > 250:
                 raise ValueError(
@@ -175,22 +232,32 @@ class EmulatorConfig:
             raise ValueError(f"home_alt_m must be finite, got {self.home_alt_m!r}")
         _check_positive("climb_rate_m_s", self.climb_rate_m_s)
         _check_positive("descent_rate_m_s", self.descent_rate_m_s)
-        _check_positive("auto_disarm_s", self.auto_disarm_s)
+        if self.auto_disarm_s is not None:
+            _check_positive("auto_disarm_s", self.auto_disarm_s)
+        if self.boot_s is not None:
+            _check_positive("boot_s", self.boot_s, allow_zero=True)
         if self.gcs_failsafe_timeout_s is not None:
             _check_positive("gcs_failsafe_timeout_s", self.gcs_failsafe_timeout_s)
         if self.signing_key is not None and (
             not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32
         ):
             raise ValueError(f"signing_key must be 32 bytes, got {self.signing_key!r}")
-        if not isinstance(self.rates, TelemetryRates):
+        if self.rates is not None and not isinstance(self.rates, TelemetryRates):
             raise TypeError(f"rates must be a TelemetryRates, got {self.rates!r}")
         if not isinstance(self.energy, EnergyParams):
             raise TypeError(f"energy must be an EnergyParams, got {self.energy!r}")
 
     @property
     def shared_port(self) -> bool:
-        """True when all vehicles share one link (``port`` given)."""
-        return self.port is not None
+        """True when all vehicles share one UDP link (``port`` given, no ``tcp_port``)."""
+        return self.port is not None and self.tcp_port is None
+
+    @property
+    def telemetry_rates(self) -> TelemetryRates:
+        """``rates``, or what the personality's real autopilot streams unprompted."""
+        if self.rates is not None:
+            return self.rates
+        return ARDUPILOT_DEFAULT_RATES if self.autopilot == "ardupilot" else PX4_DEFAULT_RATES
 
     def sysid(self, index: int) -> int:
         """System id of vehicle ``index``."""
@@ -201,4 +268,4 @@ class EmulatorConfig:
 
 def _check_port(name: str, value: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
-        raise ValueError(f"{name} must be a UDP port in [1, 65535], got {value!r}")
+        raise ValueError(f"{name} must be a port in [1, 65535], got {value!r}")

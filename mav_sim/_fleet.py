@@ -1,15 +1,17 @@
 """The emulated fleet: vehicles, links, the shared scaled clock and the background loops.
 
-``async with EmulatedFleet(config) as fleet`` binds the UDP sockets and starts two named
-tasks in a TaskGroup owned by the fleet:
+``async with EmulatedFleet(config) as fleet`` binds the UDP sockets (or listens on the TCP
+serial ports) and starts two named tasks in a TaskGroup owned by the fleet:
 
 * ``mav_sim[fleet].telemetry_loop`` sends every vehicle's streams from one heap of due
   times (wall clock, random phase per vehicle and message, drift-free ``due += period``);
-* ``mav_sim[fleet].physics_loop`` advances flying vehicles at 10 Hz wall and runs the wall
-  clock timers (GCS failsafe, auto-disarm, silence after a crash).
+* ``mav_sim[fleet].physics_loop`` advances vehicles whose state changes with time at 10 Hz
+  wall (timers, failsafes and injected faults fire at their exact sim time, see
+  ``_vehicle``) and checks the GCS-loss failsafe.
 
-Physics is exact between calls (see ``_vehicle``), so telemetry and commands always see
-the state at the current sim time whatever the speedup.
+Physics is exact between calls, so telemetry and commands always see the state at the
+current sim time whatever the speedup. Sim time comes from the fleet's own scaled clock or
+from a clock shared with the controller (``EmulatedFleet(config, clock=...)``).
 """
 
 from __future__ import annotations
@@ -19,22 +21,22 @@ import heapq
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from mav_sim._config import EmulatorConfig
-from mav_sim._link import Link, Tlog, mavlink2, signing_timestamp
+from mav_sim._link import Link, Tlog, mavlink2, setup_signing
 from mav_sim._profiles import PROFILES
-from mav_sim._vehicle import (
-    MSG_AUTOPILOT_VERSION,
-    MSG_BATTERY_STATUS,
-    MSG_HEARTBEAT,
-    EmulatedVehicle,
-    VehicleState,
-)
+from mav_sim._tcp import FanOut, TcpSerial
+from mav_sim._vehicle import INJECTIONS, EmulatedVehicle, VehicleState
 
-__all__ = ["EmulatedFleet", "Endpoint"]
+__all__ = ["EmulatedFleet", "Endpoint", "SimClock"]
+
+M = mavlink2
+MSG_HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
+MSG_BATTERY_STATUS = M.MAVLINK_MSG_ID_BATTERY_STATUS
+MSG_AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 
 _TICK_S = 0.002  # telemetry due within this much of now goes out in the same wake-up
 _PHYSICS_PERIOD_S = 0.1
@@ -44,16 +46,29 @@ _PHYSICS_PERIOD_S = 0.1
 class Endpoint:
     """What a client connects to for some vehicles.
 
-    ``pymavlink_url`` and ``mavsdk_url`` listen on the port the vehicles send to.
+    UDP: ``pymavlink_url`` and ``mavsdk_url`` listen on the port the vehicles send to.
+    TCP (``tcp_port``): they connect to SERIAL0; ``serial1_url`` is the second port.
     """
 
     port: int
     sysids: tuple[int, ...]
     pymavlink_url: str
     mavsdk_url: str
+    serial1_url: str | None = None
 
 
-class _Clock:
+class SimClock(Protocol):
+    """A clock the emulator can share with a controller: ``now()`` in sim seconds and its
+    ``speedup`` (sim seconds per wall second), like ``fleet_controller``'s ScaledClock."""
+
+    speedup: float
+
+    def now(self) -> float:  # pragma: no cover - protocol
+        """Sim seconds."""
+        ...
+
+
+class _OwnClock:
     """Sim time = speedup x wall time since start (monotonic)."""
 
     __slots__ = ("speedup", "t0")
@@ -62,11 +77,27 @@ class _Clock:
         self.speedup = speedup
         self.t0 = time.monotonic()
 
+    def now(self) -> float:
+        return (time.monotonic() - self.t0) * self.speedup
+
+
+class _Clock:
+    """The fleet's view of time: sim seconds from ``clock``, wall seconds (monotonic)."""
+
+    __slots__ = ("clock",)
+
+    def __init__(self, clock: SimClock) -> None:
+        self.clock = clock
+
+    @property
+    def speedup(self) -> float:
+        return float(self.clock.speedup)
+
     def wall_s(self) -> float:
         return time.monotonic()
 
     def sim_s(self) -> float:
-        return (time.monotonic() - self.t0) * self.speedup
+        return float(self.clock.now())
 
 
 class EmulatedFleet:
@@ -79,16 +110,29 @@ class EmulatedFleet:
         may read it; controllers must talk MAVLink.
     endpoints : list of Endpoint
         One per link (one per vehicle, or one shared).
+
+    Parameters
+    ----------
+    config : EmulatorConfig
+        What to emulate.
+    clock : SimClock or None
+        Where sim time comes from (``now()``, ``speedup``), e.g. the controller's clock so
+        that both agree on "now"; default: the fleet's own clock, ``config.speedup`` x the
+        wall time since the fleet was made. Telemetry rates stay wall clock either way.
     """
 
-    def __init__(self, config: EmulatorConfig) -> None:
+    def __init__(self, config: EmulatorConfig, *, clock: SimClock | None = None) -> None:
         if not isinstance(config, EmulatorConfig):
             raise TypeError(f"config must be an EmulatorConfig, got {config!r}")
+        if clock is not None and not (
+            callable(getattr(clock, "now", None)) and hasattr(clock, "speedup")
+        ):
+            raise TypeError(f"clock must have now() and speedup, got {clock!r}")
         self.config = config
         self.vehicles: list[EmulatedVehicle] = []
-        self.links: list[Link] = []
+        self.links: list[Any] = []
         self.endpoints: list[Endpoint] = []
-        self._clock = _Clock(config.speedup)
+        self._clock = _Clock(clock if clock is not None else _OwnClock(config.speedup))
         self._rng = np.random.default_rng(config.seed)
         self._heap: list[tuple[float, int, int, int, int]] = []
         self._seq = 0
@@ -97,18 +141,51 @@ class EmulatedFleet:
         self._tg: asyncio.TaskGroup | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._tlog: Tlog | None = None
-        self._link_of: list[Link] = []
+        self._link_of: list[list[Any]] = []
         self.messages_sent = 0
 
     # ------------------------------------------------------------------ clock
 
     def sim_time_s(self) -> float:
-        """Shared scaled clock: sim seconds since start (``speedup`` x wall clock)."""
+        """The fleet's sim time (seconds), from its clock."""
         return self._clock.sim_s()
 
     def state(self, index: int) -> VehicleState:
         """Ground-truth snapshot of vehicle ``index``."""
         return self.vehicles[index].state()
+
+    # ------------------------------------------------------------------ injected faults
+
+    def inject(
+        self, index: int, kind: str, *args: Any, at_s: float | None = None, **kwargs: Any
+    ) -> None:
+        """Make vehicle ``index`` do ``kind`` at sim time ``at_s`` (default: now).
+
+        The behaviours real autopilots show on their own, on demand, for tests::
+
+            fleet.inject(0, "mode", "RTL")                 # someone else takes over
+            fleet.inject(1, "battery_failsafe")            # the autopilot's battery failsafe
+            fleet.inject(1, "gcs_loss", action="LAND")     # the GCS-loss failsafe fires
+            fleet.inject(2, "disarm", at_s=120.0)          # disarmed (mid-air: lost)
+            fleet.inject(0, "ack", mavlink2.MAV_RESULT_TEMPORARILY_REJECTED)  # next command
+            fleet.inject(0, "ack", mavlink2.MAV_RESULT_DENIED, 192, count=3)  # 3 gotos
+            fleet.inject(0, "soc", 35.0)                   # the battery jumps to 35 %
+            fleet.inject(0, "silence", 20.0)               # 20 sim s without a word
+
+        See :meth:`EmulatedVehicle.inject` for each kind; unknown kinds or bad arguments
+        raise ValueError at once.
+        """
+        if kind not in INJECTIONS:
+            raise ValueError(f"unknown injection {kind!r}; known: {', '.join(INJECTIONS)}")
+        if not 0 <= index < len(self.vehicles):
+            raise ValueError(f"no vehicle {index!r} (the fleet has {len(self.vehicles)})")
+        v = self.vehicles[index]
+        if at_s is None:
+            v.inject(kind, *args, **kwargs)
+        else:
+            v.schedule(float(at_s), kind, *args, **kwargs)
+        if v.events:
+            self._flush_events(v)
 
     @property
     def rejected_unsigned(self) -> int:
@@ -151,10 +228,30 @@ class EmulatedFleet:
 
     def _close_links(self) -> None:
         for link in self.links:
-            if link.transport is not None:
+            if isinstance(link, TcpSerial):
+                link.close()
+            elif link.transport is not None:
                 link.transport.close()
         if self._tlog is not None:
             self._tlog.close()
+
+    async def _open_tcp(self) -> None:
+        c = self.config
+        assert c.tcp_port is not None
+        for i in range(c.n_vehicles):
+            ports = []
+            for offset in (0, 2):  # SERIAL0, SERIAL1
+                serial = TcpSerial(
+                    host=c.host,
+                    port=c.tcp_port + 10 * i + offset,
+                    on_message=self._on_message,
+                    signing_key=c.signing_key,
+                    tlog=self._tlog,
+                )
+                await serial.start()
+                self.links.append(serial)
+                ports.append(serial)
+            self._link_of.append(ports)
 
     async def _open_links(self, loop: asyncio.AbstractEventLoop) -> None:
         c = self.config
@@ -165,28 +262,31 @@ class EmulatedFleet:
             else list(self._rng.uniform(c.soh_range[0], c.soh_range[1], c.n_vehicles))
         )
         uids = self._rng.integers(1, 2**63 - 1, size=c.n_vehicles)
-        unix_start = time.time()
-        n_links = 1 if c.shared_port else c.n_vehicles
-        for j in range(n_links):
-            port = c.port if c.shared_port else c.base_port + j
-            assert port is not None
-            link = Link(
-                remote=(c.host, port),
-                on_message=self._on_message,
-                signing_key=c.signing_key,
-                tlog=self._tlog,
-            )
-            await loop.create_datagram_endpoint(lambda link=link: link, local_addr=(c.host, 0))
-            self.links.append(link)
+        unix_start = time.time() - self._clock.sim_s()
+        if c.tcp_port is not None:
+            await self._open_tcp()
+        else:
+            n_links = 1 if c.shared_port else c.n_vehicles
+            for j in range(n_links):
+                port = c.port if c.shared_port else c.base_port + j
+                assert port is not None
+                link = Link(
+                    remote=(c.host, port),
+                    on_message=self._on_message,
+                    signing_key=c.signing_key,
+                    tlog=self._tlog,
+                )
+                await loop.create_datagram_endpoint(lambda link=link: link, local_addr=(c.host, 0))
+                self.links.append(link)
+            for i in range(c.n_vehicles):
+                self._link_of.append([self.links[0 if c.shared_port else i]])
         for i in range(c.n_vehicles):
-            link = self.links[0 if c.shared_port else i]
+            ports = self._link_of[i]
             sysid = c.sysid(i)
-            mav = mavlink2.MAVLink(link.tx(), srcSystem=sysid, srcComponent=1)
+            sink = ports[0].tx() if len(ports) == 1 else FanOut(ports)
+            mav = mavlink2.MAVLink(sink, srcSystem=sysid, srcComponent=1)
             if c.signing_key is not None:
-                mav.signing.secret_key = c.signing_key
-                mav.signing.sign_outgoing = True
-                mav.signing.link_id = i % 256
-                mav.signing.timestamp = signing_timestamp()
+                setup_signing(mav, c.signing_key, i % 256)
             v = EmulatedVehicle(
                 index=i,
                 sysid=sysid,
@@ -201,8 +301,8 @@ class EmulatedFleet:
                 on_rate_change=self._set_rate,
             )
             self.vehicles.append(v)
-            self._link_of.append(link)
-            link.vehicles[sysid] = v
+            for port in ports:
+                port.vehicles[sysid] = v
         now = self._clock.wall_s()
         for v in self.vehicles:
             for msg_id, rate in v.default_rates_hz.items():
@@ -212,6 +312,19 @@ class EmulatedFleet:
                     if msg_id == MSG_HEARTBEAT:
                         first = now + float(self._rng.uniform(0.0, min(period, 0.05)))
                     self._schedule(v.index, msg_id, period, first)
+        if c.tcp_port is not None:
+            for ports in self._link_of:
+                s0, s1 = ports
+                self.endpoints.append(
+                    Endpoint(
+                        port=s0.port,
+                        sysids=tuple(sorted(s0.vehicles)),
+                        pymavlink_url=f"tcp:{c.host}:{s0.port}",
+                        mavsdk_url=f"tcpout://{c.host}:{s0.port}",
+                        serial1_url=f"tcp:{c.host}:{s1.port}",
+                    )
+                )
+            return
         for link in self.links:
             port = link.remote[1]
             self.endpoints.append(
@@ -254,9 +367,15 @@ class EmulatedFleet:
     def _flush_events(self, vehicle: EmulatedVehicle) -> None:
         while vehicle.events and not vehicle.silent:
             text = vehicle.events.pop(0)
-            severity = 0 if text.startswith("EMERGENCY") else 4 if "failsafe" in text else 6
+            low = text.lower()
+            if text.startswith("EMERGENCY"):
+                severity = M.MAV_SEVERITY_EMERGENCY
+            elif "failsafe" in low or "battery" in low or "denied" in low or "prearm" in low:
+                severity = M.MAV_SEVERITY_WARNING
+            else:
+                severity = M.MAV_SEVERITY_INFO
             vehicle.mav.statustext_send(severity, text.encode()[:50])
-            if severity == 0:
+            if severity == M.MAV_SEVERITY_EMERGENCY:
                 self.send_now(vehicle, MSG_HEARTBEAT)
 
     async def _telemetry_loop(self) -> None:
@@ -291,12 +410,10 @@ class EmulatedFleet:
         while True:
             sim_now = clock.sim_s()
             wall = clock.wall_s()
-            for v, link in zip(self.vehicles, self._link_of, strict=True):
-                if v.silent:
-                    continue
-                if v.airborne or v.armed:
+            for v in self.vehicles:
+                if v.needs_advance:
                     v.advance_to(sim_now)
-                v.check_timers(wall, link.last_gcs_heartbeat_wall_s)
+                v.check_timers(wall)
                 if v.events:
                     self._flush_events(v)
             await asyncio.sleep(_PHYSICS_PERIOD_S)
@@ -311,8 +428,10 @@ class EmulatedFleet:
         src_comp = msg.get_srcComponent()
         if src_sys in link.vehicles and src_comp == 1:
             return  # our own traffic echoed back
-        if msg_id == 0:  # HEARTBEAT of a GCS/controller: the link is alive
+        if msg_id == MSG_HEARTBEAT:  # HEARTBEAT of a GCS/controller: the link is alive
             link.last_gcs_heartbeat_wall_s = self._clock.wall_s()
+            for v in link.vehicles.values():
+                v.note_gcs_heartbeat(src_sys, msg.type)
             return
         target = getattr(msg, "target_system", 0)
         if target == 0:
@@ -326,8 +445,8 @@ class EmulatedFleet:
         if target_comp not in (0, 1):
             return
         for v in targets:
-            if v.lost:
-                continue  # a lost vehicle answers nothing
+            if v.lost or v.silent:
+                continue  # a lost (or silenced) vehicle answers nothing
             self._dispatch(v, msg, msg_id, src_sys, src_comp)
             if v.events:
                 self._flush_events(v)
@@ -336,44 +455,45 @@ class EmulatedFleet:
         self, v: EmulatedVehicle, msg: Any, msg_id: int, src_sys: int, src_comp: int
     ) -> None:
         mav = v.mav
-        if msg_id == 76:  # COMMAND_LONG
+        if msg_id == M.MAVLINK_MSG_ID_COMMAND_LONG:
             p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
             self._command(v, msg.command, p, None, None, src_sys, src_comp)
-        elif msg_id == 75:  # COMMAND_INT
+        elif msg_id == M.MAVLINK_MSG_ID_COMMAND_INT:
             p = (msg.param1, msg.param2, msg.param3, msg.param4, math.nan, math.nan, msg.z)
             self._command(v, msg.command, p, msg.frame, (msg.x, msg.y), src_sys, src_comp)
-        elif msg_id == 86:  # SET_POSITION_TARGET_GLOBAL_INT
+        elif msg_id == M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT:
             v.handle_setpoint(
                 msg.coordinate_frame, msg.type_mask, msg.lat_int, msg.lon_int, msg.alt
             )
-        elif msg_id == 11:  # SET_MODE
+        elif msg_id == M.MAVLINK_MSG_ID_SET_MODE:
             result = v.set_mode_custom(msg.base_mode, msg.custom_mode)
-            mav.command_ack_send(11, result, 0, 0, src_sys, src_comp)
-        elif msg_id == 20:  # PARAM_REQUEST_READ
+            mav.command_ack_send(M.MAV_CMD_DO_SET_MODE, result, 0, 0, src_sys, src_comp)
+        elif msg_id == M.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
             name = _param_name(msg.param_id)
             if msg.param_index >= 0:
                 if msg.param_index < len(v.param_order):
                     self._send_param(v, v.param_order[msg.param_index])
             elif name in v.params:
                 self._send_param(v, name)
-        elif msg_id == 21:  # PARAM_REQUEST_LIST
+        elif msg_id == M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
             for name in v.param_order:
                 self._send_param(v, name)
-        elif msg_id == 23:  # PARAM_SET
+        elif msg_id == M.MAVLINK_MSG_ID_PARAM_SET:
             name = _param_name(msg.param_id)
             if name in v.params:
                 v.set_param(name, float(msg.param_value))
                 self._send_param(v, name)
-        elif msg_id == 111:  # TIMESYNC
+        elif msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:
                 mav.timesync_send(int(self._clock.sim_s() * 1e9), msg.ts1)
-        elif msg_id == 4:  # PING
+        elif msg_id == M.MAVLINK_MSG_ID_PING:
             if msg.target_system == 0:
                 mav.ping_send(msg.time_usec, msg.seq, src_sys, src_comp)
-        elif msg_id == 66:  # REQUEST_DATA_STREAM (legacy): position + status streams
+        elif msg_id == M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM:  # legacy: position + status
             rate = msg.req_message_rate if msg.start_stop else 0
-            period = 1.0 / min(rate, self.config.rates.max_rate_hz) if rate > 0 else None
-            for stream in (33, 1, 147, 245):
+            max_hz = self.config.telemetry_rates.max_rate_hz
+            period = 1.0 / min(rate, max_hz) if rate > 0 else None
+            for stream in _LEGACY_STREAMS:
                 self._set_rate(v, stream, period)
 
     def _command(
@@ -386,6 +506,12 @@ class EmulatedFleet:
         src_sys: int,
         src_comp: int,
     ) -> None:
+        injected = v.take_ack_override(command)
+        if injected is not None and injected != M.MAV_RESULT_IN_PROGRESS:
+            v.mav.command_ack_send(command, injected, 0, 0, src_sys, src_comp)
+            return
+        if injected is not None:
+            v.mav.command_ack_send(command, injected, 50, 0, src_sys, src_comp)
         result, replies = v.handle_command(command, p, frame, xy)
         v.mav.command_ack_send(command, result, 0, 0, src_sys, src_comp)
         for msg_id in replies:
@@ -398,6 +524,14 @@ class EmulatedFleet:
         v.mav.param_value_send(
             name.encode(), v.params[name], 9, len(v.param_order), v.param_order.index(name)
         )
+
+
+_LEGACY_STREAMS = (
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    M.MAVLINK_MSG_ID_SYS_STATUS,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+)
 
 
 def _param_name(raw: Any) -> str:

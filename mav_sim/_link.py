@@ -10,17 +10,16 @@ the next datagram), then routed by ``target_system``.
 from __future__ import annotations
 
 import asyncio
-import os
+import hashlib
+import hmac
 import struct
 import time
 from collections.abc import Callable, Iterator
 from typing import IO, Any, cast
 
-os.environ.setdefault("MAVLINK20", "1")
-
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-__all__ = ["Link", "Tlog", "mavlink2", "split_frames"]
+__all__ = ["Link", "Tlog", "mavlink2", "setup_signing", "split_frames"]
 
 REMOTE_TTL_S = 10.0
 SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 10 us from it
@@ -30,6 +29,83 @@ _ALWAYS_ALLOWED_UNSIGNED = frozenset({0, 109})  # HEARTBEAT, RADIO_STATUS
 def signing_timestamp() -> int:
     """The current MAVLink 2 signing timestamp (10 us units since 2015-01-01)."""
     return int((time.time() - SIGNING_EPOCH_S) * 100_000)
+
+
+class _WallClockSigning(mavlink2.MAVLinkSigning):  # type: ignore[misc]
+    """Outgoing signing state whose timestamp never falls behind the wall clock.
+
+    pymavlink starts from a fixed value and adds 1 per frame, so after a long run a
+    vehicle's frames carry timestamps far in the past, and a GCS that restarts refuses
+    them as a stale new stream (MAVLink's one-minute rule). Reading gives
+    ``max(last + 1, now)``; pymavlink's ``+= 1`` after each frame stores the use.
+    """
+
+    def __init__(self) -> None:
+        self._last = 0
+        super().__init__()
+
+    @property  # type: ignore[override]
+    def timestamp(self) -> int:
+        now = signing_timestamp()
+        return now if now > self._last else self._last + 1
+
+    @timestamp.setter
+    def timestamp(self, value: int) -> None:
+        self._last = max(self._last, value - 1)
+
+
+def setup_signing(mav: Any, key: bytes, link_id: int) -> None:
+    """Sign everything ``mav`` (a vehicle's encoder) sends, with wall-clock timestamps."""
+    mav.signing = _WallClockSigning()
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = link_id
+
+
+class _SignedParser(mavlink2.MAVLink):  # type: ignore[misc]
+    """pymavlink's parser with a signature check that verifies the signature first.
+
+    Work-round: pymavlink's ``check_signature`` records a frame's timestamp as its
+    stream's latest *before* comparing the signature, so one badly signed frame with a
+    far-future timestamp would lock the real controller out for good. Here only a proven
+    signature moves a stream. Replays across a restart of the emulator: the accepted
+    timestamps are not persisted; instead a stream the link has not seen yet must carry a
+    timestamp no older than the link's own start (wall clock). A controller signs with
+    timestamps that never fall behind its wall clock (fleet_controller does), so its
+    frames sent after the restart pass, while any frame captured before the restart is
+    older than the restart and refused. (Clock skew between machines only delays a new
+    stream by the skew.)
+    """
+
+    def __init__(self) -> None:
+        super().__init__(None)
+        self.started_ticks = signing_timestamp()
+        self._failed = False
+
+    def check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        key = self.signing.secret_key
+        assert key is not None
+        expected = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            self._failed = True
+            return False
+        stamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream = (msgbuf[-13], src_system, src_component)
+        latest = self.signing.stream_timestamps.get(stream)
+        if stamp <= (self.started_ticks - 1 if latest is None else latest):
+            self._failed = True
+            return False
+        self.signing.stream_timestamps[stream] = stamp
+        return True
+
+    def allow_unsigned(self, mav: Any, msg_id: int) -> bool:
+        """pymavlink's ``allow_unsigned_callback``, also called after a failed check: a
+        badly signed or replayed frame is never let through; an unsigned HEARTBEAT or
+        RADIO_STATUS is."""
+        if self._failed:
+            self._failed = False
+            return False
+        return msg_id in _ALWAYS_ALLOWED_UNSIGNED
 
 
 def split_frames(data: bytes) -> Iterator[bytes]:
@@ -120,11 +196,10 @@ class Link(asyncio.DatagramProtocol):
         self._tlog = tlog
         self.transport: asyncio.DatagramTransport | None = None
         self._remotes: dict[tuple[str, int], float] = {}
-        self.parser = mavlink2.MAVLink(None)
+        self.parser = _SignedParser()
         if signing_key is not None:
             self.parser.signing.secret_key = signing_key
-            self.parser.signing.timestamp = signing_timestamp()
-            self.parser.signing.allow_unsigned_callback = _allow_unsigned
+            self.parser.signing.allow_unsigned_callback = self.parser.allow_unsigned
         self.vehicles: dict[int, Any] = {}
         self.last_gcs_heartbeat_wall_s: float | None = None
         self.rx_frames = 0
@@ -166,7 +241,7 @@ class Link(asyncio.DatagramProtocol):
 
     @property
     def rejected_unsigned(self) -> int:
-        """Frames dropped because they were unsigned or badly signed."""
+        """Frames dropped because they were unsigned, badly signed or replayed."""
         return int(self.parser.signing.reject_count)
 
     def tx(self) -> _Tx:
@@ -189,7 +264,3 @@ class Link(asyncio.DatagramProtocol):
         self.tx_frames += 1
         if self._tlog is not None:
             self._tlog.write(buf)
-
-
-def _allow_unsigned(mav: Any, msg_id: int) -> bool:
-    return msg_id in _ALWAYS_ALLOWED_UNSIGNED

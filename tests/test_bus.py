@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
+import math
 import random
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -11,18 +13,20 @@ from typing import TYPE_CHECKING
 import aiomqtt
 import pytest
 
-from fleet_controller._exceptions import BusError, ConfigError
-from fleet_controller.bus import InProcessBus
-from fleet_controller.messages import (
+from fleet_controller.core.errors import BusError, ConfigError
+from fleet_controller.core.messages import (
     Award,
     Bid,
     DeliveryReport,
+    InvalidMessage,
     Message,
     OrderRequest,
     TaskAnnouncement,
+    UavStatus,
 )
-from fleet_controller.mqtt import Backoff, MqttBus, MqttUrl, parse_mqtt_url
 from fleet_controller.testing import check_bus
+from fleet_controller.transports.bus import InProcessBus
+from fleet_controller.transports.mqtt import Backoff, MqttBus, MqttUrl, parse_mqtt_url
 
 if TYPE_CHECKING:
     from conftest import Broker
@@ -93,15 +97,90 @@ async def test_check_bus_catches_a_broken_bus(bus: type[InProcessBus]) -> None:
         await check_bus(bus, timeout_s=0.5)
 
 
+# -- every message parsed, never trusted --------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("build", "match"),
+    [
+        (lambda: Award(task_id=1, order_id=0, uav_id=1, distance_m=math.nan), "distance_m"),
+        (lambda: Award(task_id=1, order_id=0, uav_id=1, kind="decline"), "kind"),
+        (lambda: Bid(task_id=True, uav_id=1, value=0.5), "task_id must be an integer"),
+        (lambda: Bid(task_id=1, uav_id=-3, value=0.5), "uav_id must be >= 0"),
+        (lambda: UavStatus(uav_id=0, state="charge", available=True), "state must be one of"),
+        (lambda: UavStatus(uav_id=0, state="wait", available=1), "available"),
+        (lambda: DeliveryReport(order_id=0, uav_id=0, outcome="delivered", time_s=1e30), "time_s"),
+        (lambda: OrderRequest(distance_m=10**400, mass_kg=1), "distance_m must be <="),
+        (lambda: OrderRequest(distance_m=1, mass_kg=1, request_id="\ud800"), "surrogates"),
+        (lambda: OrderRequest(distance_m=1, mass_kg=1, request_id=7), "must be a string"),  # type: ignore[arg-type]
+    ],
+)
+def test_an_invalid_message_cannot_be_built(build: Callable[[], Message], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        build()
+
+
+@pytest.mark.asyncio
+async def test_the_in_process_bus_reads_raw_input_as_mqtt_does() -> None:
+    async with InProcessBus() as bus, bus.subscribe(Bid, InvalidMessage) as sub:
+        good = {"type": "bid", "task_id": 1, "uav_id": 2, "value": 0.5}
+        await bus.publish(good)  # a dict is decoded like a payload
+        await bus.publish(b"[" * 1000)
+        await bus.publish_raw("fleet/uav/3/bid", json.dumps(good))  # UAV 2 on UAV 3's topic
+        await bus.publish_raw("fleet/uav/2/bid", json.dumps({**good, "value": math.inf}))
+        got = await _take(sub, 4)
+    assert got[0] == Bid(task_id=1, uav_id=2, value=0.5)
+    assert [g.code for g in got[1:]] == ["too_deep", "wrong_topic", "invalid"]
+    assert all(isinstance(g, InvalidMessage) for g in got[1:])
+    assert got[2].topic == "fleet/uav/3/bid"
+    assert dict(bus.invalid) == {"too_deep": 1, "wrong_topic": 1, "invalid": 1}
+    with pytest.raises(TypeError, match="not a bus message"):
+        await bus.publish(42)  # type: ignore[arg-type]
+
+
+@pytest.mark.asyncio
+async def test_a_subscription_without_invalid_message_never_sees_bad_input() -> None:
+    async with InProcessBus() as bus, bus.subscribe() as everything:
+        await bus.publish(b"not json")
+        marker = Award(task_id=1, order_id=1, uav_id=1)
+        await bus.publish(marker)
+        assert await _take(everything, 1) == [marker]
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_a_forged_award_with_nan_never_reaches_an_agent(mqtt_broker: Broker) -> None:
+    async with (
+        MqttBus(mqtt_broker.url) as bus,
+        bus.subscribe(Award) as agent_side,
+        bus.subscribe(InvalidMessage) as bad,
+        aiomqtt.Client(mqtt_broker.host, mqtt_broker.port) as raw,
+    ):
+        await raw.publish(
+            "fleet/fc/award",
+            b'{"type":"award","task_id":1,"order_id":0,"uav_id":1,"distance_m":NaN}',
+            qos=1,
+        )
+        await raw.publish("fleet/fc/award", b"[" * 1000, qos=1)
+        good = Award(task_id=2, order_id=0, uav_id=1, distance_m=1500.0, mass_kg=1.0)
+        await bus.publish(good)
+        assert await _take(agent_side, 1) == [good]
+        got = await _take(bad, 2)
+    assert [g.code for g in got] == ["invalid", "too_deep"]
+    assert "distance_m must be finite" in got[0].reason
+    assert bus.stats.invalid == {"invalid": 1, "too_deep": 1}
+
+
 # -- URLs and configuration -------------------------------------------------------------
 
 
 def test_parse_mqtt_url() -> None:
     assert parse_mqtt_url("mqtt://127.0.0.1") == MqttUrl(host="127.0.0.1")
-    assert parse_mqtt_url("mqtt://fc:p%40ss@broker.local:1884/depot/north") == MqttUrl(
-        host="broker.local", port=1884, username="fc", password="p@ss", prefix="depot/north"
+    assert parse_mqtt_url("mqtt://f%40c@broker.local:1884/depot/north") == MqttUrl(
+        host="broker.local", port=1884, username="f@c", prefix="depot/north"
     )
     assert parse_mqtt_url("mqtt://u@h:2000/").username == "u"
+    assert parse_mqtt_url("mqtts://h") == MqttUrl(host="h", port=8883, tls=True)
 
 
 @pytest.mark.parametrize(
@@ -121,10 +200,14 @@ def test_bad_mqtt_url_is_named(url: str) -> None:
         parse_mqtt_url(url)
 
 
-def test_bad_url_hides_the_password() -> None:
+@pytest.mark.parametrize(
+    "url", ["ftp://fc:hunter2@h", "mqtt://fc:hunter2@h:abc", "mqtt://fc:hun/ter2@h/fleet"]
+)
+def test_bad_url_hides_the_password(url: str) -> None:
     with pytest.raises(ConfigError) as info:
-        parse_mqtt_url("ftp://fc:hunter2@h")
+        parse_mqtt_url(url)
     assert "hunter2" not in str(info.value)
+    assert "ter2" not in str(info.value)
 
 
 @pytest.mark.parametrize(
@@ -180,6 +263,7 @@ async def test_undecodable_messages_are_skipped(mqtt_broker: Broker) -> None:
         await bus.publish(good)
         assert await _take(sub, 1) == [good]
         assert bus.stats.decode_errors == 6
+        assert bus.stats.invalid == {"not_utf8": 1, "not_object": 1, "invalid": 2, "wrong_type": 2}
 
 
 @pytest.mark.asyncio
@@ -209,14 +293,14 @@ async def test_per_uav_topics_on_the_wire(mqtt_broker: Broker) -> None:
 async def test_credentials(make_mqtt_broker: Callable[..., Broker]) -> None:
     broker = make_mqtt_broker(users={"fc": "s3cret", "uav-1": "other"})
     async with (
-        MqttBus(broker.url_for("fc", "s3cret")) as fc,
+        MqttBus(broker.url_for("fc"), password="s3cret") as fc,
         MqttBus(broker.url, username="uav-1", password="other") as uav,
         fc.subscribe(Bid) as bids,
     ):
         await uav.publish(Bid(task_id=1, uav_id=1, value=0.5))
         assert await _take(bids, 1) == [Bid(task_id=1, uav_id=1, value=0.5)]
     with pytest.raises(BusError, match=r"refused the credentials of user 'fc'") as info:
-        async with MqttBus(broker.url_for("fc", "wrong")):
+        async with MqttBus(broker.url_for("fc"), password="wrong"):
             pass  # pragma: no cover
     assert isinstance(info.value.__cause__, aiomqtt.MqttError)
     assert "wrong" not in str(info.value)

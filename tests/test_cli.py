@@ -59,12 +59,20 @@ def test_a_command_whose_optional_dependency_is_missing_says_so(monkeypatch, cap
             raise ModuleNotFoundError("No module named 'pyarrow'", name="pyarrow")
         return real(name, *args, **kwargs)
 
-    import fleet_controller
-
-    names = ("sweep", "_sweep_records", "_sweep_exec", "report", "_report_figures")
+    names = (
+        "cli.sweep",
+        "cli.report",
+        "experiments.sweep",
+        "experiments.records",
+        "experiments.executor",
+        "experiments.report",
+        "experiments.figures",
+    )
     for name in names:  # forget them (module and package attribute) so they import anew
         monkeypatch.delitem(sys.modules, f"fleet_controller.{name}", raising=False)
-        monkeypatch.delattr(fleet_controller, name, raising=False)
+        package, _, attr = f"fleet_controller.{name}".rpartition(".")
+        if package in sys.modules:
+            monkeypatch.delattr(sys.modules[package], attr, raising=False)
     monkeypatch.setattr(builtins, "__import__", fake)
     assert main(["sweep"]) == 2
     assert "ready-bid-go[sweep]" in capsys.readouterr().err
@@ -75,3 +83,46 @@ def test_readme_opens_with_the_two_commands_and_ci_runs_the_test_one() -> None:
     main_job, tests = (ln.split("#")[0].strip() for ln in lines[:2])
     assert "fleet run" in main_job and "pytest" in tests
     assert tests in (ROOT / ".ci" / "run").read_text()
+
+
+def _closed_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:  # bound, never listening: a connect is refused
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_runtime_io_errors_are_one_line_with_their_own_exit_status(tmp_path: Path) -> None:
+    port = _closed_tcp_port()
+    argv = [
+        *FLEET,
+        "run",
+        "--vehicles",
+        "1",
+        "--hours",
+        "0.01",
+        "--connect",
+        f"tcp:127.0.0.1:{port}",
+    ]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 4, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "--debug" in lines[0], lines
+    debug = subprocess.run([*argv, "--debug"], capture_output=True, text=True, timeout=120)
+    assert debug.returncode != 0 and "Traceback" in debug.stderr
+    tlog = tmp_path / "no" / "such" / "dir" / "x.tlog"
+    out = subprocess.run(
+        [*FLEET, "run", "--vehicles", "1", "--hours", "0.01", "--tlog", str(tlog)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 4 and str(tlog) in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_missing_orders_file_is_a_configuration_error(tmp_path: Path, capsys) -> None:
+    missing = tmp_path / "orders.jsonl"
+    assert main(["run", "--hours", "0.01", "--orders-file", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert str(missing) in err and "no such file" in err

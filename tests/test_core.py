@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from fleet_controller._exceptions import InvalidTransition
-from fleet_controller.agent import UavAgent, UavState
-from fleet_controller.auction import WinnerRule, select_winner
-from fleet_controller.fc import FulfilmentCentre
-from fleet_controller.messages import (
+from fleet_controller.core.agent import UavAgent, UavState
+from fleet_controller.core.auction import WinnerRule, select_winner
+from fleet_controller.core.errors import InvalidTransition
+from fleet_controller.core.fc import FulfilmentCentre
+from fleet_controller.core.messages import (
     Award,
     Bid,
     BidKind,
@@ -15,8 +15,8 @@ from fleet_controller.messages import (
     TaskAnnouncement,
     message_from_dict,
 )
-from fleet_controller.orders import Order, OrderQueue
-from fleet_controller.policy import LinearSvmPolicy, ThresholdPolicy
+from fleet_controller.core.orders import Order, OrderQueue
+from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
 
 
 def bids(*values: float) -> list[Bid]:

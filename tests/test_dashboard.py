@@ -14,14 +14,14 @@ from types import SimpleNamespace
 import pytest
 from rich.console import Console
 
-from fleet_controller import dashboard
-from fleet_controller.agent import UavState
-from fleet_controller.clock import ScaledClock
-from fleet_controller.config import SimConfig
-from fleet_controller.dashboard import SpeedMeter, live_dashboard, render, soc_bar
-from fleet_controller.live import LiveConfig, LiveRun, run_live
+from fleet_controller.core.agent import UavState
+from fleet_controller.core.config import SimConfig
+from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.live import LiveConfig, LiveRun, run_live
 from fleet_controller.sim import fleet_soh
 from fleet_controller.testing import FakeVehicle
+from fleet_controller.ui import dashboard
+from fleet_controller.ui.dashboard import SpeedMeter, live_dashboard, render, soc_bar
 
 SHOW_CURSOR = "\x1b[?25h"
 HIDE_CURSOR = "\x1b[?25l"
@@ -178,7 +178,7 @@ async def test_a_frame_that_fails_is_logged_and_the_dashboard_goes_on(
     monkeypatch.setattr(dashboard, "render", broken)
     run = LiveRun(LiveConfig(sim=SimConfig(uavs=2), hours=1.0))
     console = terminal_console()
-    with caplog.at_level(logging.WARNING, logger="fleet_controller.dashboard"):
+    with caplog.at_level(logging.WARNING, logger="fleet_controller.ui.dashboard"):
         await run_dashboard_for(run, console, 0.5)
     assert calls >= 3  # it kept drawing after the first failure
     assert "cannot render this frame: RuntimeError('boom')" in _ANSI.sub("", text_of(console))
@@ -200,7 +200,7 @@ async def test_a_console_that_fails_ends_the_dashboard_not_the_run(
 ) -> None:
     run = LiveRun(LiveConfig(sim=SimConfig(uavs=2), hours=1.0))
     console = Console(file=_BrokenFile(), force_terminal=terminal, width=80)
-    with caplog.at_level(logging.ERROR, logger="fleet_controller.dashboard"):
+    with caplog.at_level(logging.ERROR, logger="fleet_controller.ui.dashboard"):
         await asyncio.wait_for(live_dashboard(run, console=console), timeout=5)  # returns
     assert any("console failed" in r.getMessage() for r in caplog.records)
 
@@ -251,3 +251,118 @@ def test_speed_meter_uses_each_vehicles_own_clock() -> None:
     assert meter.sample(_fake_run([5.0 + 300 * 18, 1200.0 + 100 * 18]), wall_s=20.0) == (
         pytest.approx(200.0)
     )
+
+
+# -- fleet_counters, and fleet run's progress lines and summary ------------------------------
+
+
+@pytest.mark.asyncio
+async def test_fleet_counters_match_the_runs_record() -> None:
+    got: list[dict[str, int]] = []
+
+    async def during(started: asyncio.Future[LiveRun], vs: list[FakeVehicle]) -> None:
+        run = await started
+        while run.fc is None or not run.fc.done.is_set():
+            got.append(dashboard.fleet_counters(run))
+            await asyncio.sleep(0.05)
+
+    run = await fake_fleet_run(during)
+    c = dashboard.fleet_counters(run)
+    fc = run.fc
+    assert fc is not None
+    assert c["orders"] == len(fc.fc.records) and c["queued"] == len(fc.fc.queue)
+    assert c["pending"] == c["orders"] - c["delivered"]
+    assert c["aborted"] == fc.stats.aborted and c["lost"] == fc.stats.lost
+    assert any(g["in_air"] > 0 for g in got)
+    assert set(c) == {
+        "orders", "delivered", "aborted", "lost", "pending", "in_air", "queued", "withdrawn",
+        "rejected",
+    }  # fmt: skip
+
+
+class _Stream(io.StringIO):
+    def __init__(self, tty: bool) -> None:
+        super().__init__()
+        self._tty = tty
+
+    def isatty(self) -> bool:
+        return self._tty
+
+
+def _progress_run(sim_s: float) -> LiveRun:
+    run = LiveRun(LiveConfig(sim=SimConfig(uavs=2), hours=2.0))
+    run.clock = SimpleNamespace(now=lambda: sim_s)  # type: ignore[assignment]
+    run.fc = SimpleNamespace(  # type: ignore[assignment]
+        fc=SimpleNamespace(records={}, queue=[]),
+        stats=SimpleNamespace(aborted=0, lost=0, withdrawn=[], rejected_orders=0),
+    )
+    return run
+
+
+def test_progress_off_a_terminal_is_plain_lines() -> None:
+    from fleet_controller.cli.run import Progress
+
+    out = _Stream(tty=False)
+    wall = [0.0]
+    p = Progress(out, 7200.0, time_fn=lambda: wall[0])
+    assert p.period_s == 10.0
+    for k in range(3):
+        wall[0] = 10.0 * k
+        p.show(_progress_run(1000.0 * k))
+    p.end(_progress_run(7200.0))
+    text = out.getvalue()
+    assert "\r" not in text and "\x1b" not in text
+    lines = text.splitlines()
+    assert len(lines) == 4 and text.endswith("\n")
+    assert "ETA" not in lines[0] and "ETA 52 s" in lines[2]  # 5200 sim s at 100x
+
+
+def test_progress_on_a_terminal_is_one_line_with_an_eta() -> None:
+    from fleet_controller.cli.run import Progress
+
+    out = _Stream(tty=True)
+    wall = [0.0]
+    p = Progress(out, 7200.0, time_fn=lambda: wall[0])
+    assert p.period_s == 1.0
+    p.show(_progress_run(0.0))
+    wall[0] = 2.0
+    p.show(_progress_run(400.0))  # 200x: 6800 sim s left = 34 s
+    text = out.getvalue()
+    assert text.count("\r") == 2 and "\n" not in text and "ETA 34 s" in text
+    p.end(None)
+    assert out.getvalue().endswith("\n")
+
+
+def _metrics(**kw: object) -> dict:
+    m = {
+        "orders": 5, "delivered": 3, "aborted": 1, "lost": 0, "pending": 2,
+        "delivery_time_median_min": 7.0, "delivery_time_mean_min": 7.5,
+        "backlog_age_h_by_week": [0.5], "decision_accuracy_by_week": None, "sim_hours": 2.0,
+        "wall_s": 40.0, "config": {"strategy": "least-confident", "tau_min": 4, "uavs": 2,
+                                   "seed": 0, "preset": "paper"},
+        "withdrawn": [], "late_slots": 7, "rejected_orders": 2, "airborne_at_end": [],
+        "stopped_early": False,
+    }  # fmt: skip
+    m.update(kw)
+    return m
+
+
+def test_summary_has_late_slots_withdrawn_rejected_and_exit_statuses(capsys) -> None:
+    from fleet_controller.cli.run import EXIT_AIRBORNE, print_result
+
+    assert print_result(_metrics(), as_json=False, airborne_exit=True) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"late advertisement slots\s+7", out)
+    assert re.search(r"rejected orders\s+2", out) and re.search(r"withdrawn UAVs\s+0", out)
+    w = _metrics(withdrawn=[[1800.0, 1, "silent"], [3600.0, 1, "vehicle link lost"]])
+    assert print_result(w, as_json=False, airborne_exit=True) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"withdrawn UAVs\s+1", out) and "UAV 1 at 0.50 h (silent)" in out
+    up = _metrics(airborne_at_end=[1])
+    assert print_result(up, as_json=False, airborne_exit=True) == EXIT_AIRBORNE == 3
+    assert "STILL IN THE AIR: UAVs [1]" in capsys.readouterr().out
+    assert print_result(up, as_json=True, airborne_exit=True) == 3
+    assert print_result(up, as_json=True) == 0  # fleet fc: its agents bring them home
+    both = _metrics(airborne_at_end=[0], stopped_early=True)
+    assert print_result(both, as_json=True, airborne_exit=True) == 3
+    assert print_result(_metrics(stopped_early=True), as_json=True, airborne_exit=True) == 130

@@ -14,15 +14,16 @@ import json
 import math
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
 
 import pytest
 
-from fleet_controller.config import SimConfig
-from fleet_controller.live import LiveConfig, run_live
-from fleet_controller.metrics import METRIC_KEYS
+from fleet_controller.core.config import SimConfig
+from fleet_controller.core.metrics import METRIC_KEYS
+from fleet_controller.runtime.live import LiveConfig, run_live
 from fleet_controller.sim import run_trial
 
 pytestmark = pytest.mark.network
@@ -123,18 +124,94 @@ async def test_twin_agreement_with_the_fast_simulator() -> None:
         a = sum(r[key] for r in sim_runs)
         b = sum(r[key] for r in live_runs)
         assert abs(a - b) <= 3 * math.sqrt(a + b) + 2, (key, a, b)
-    med_sim = sorted(r["delivery_time_median_min"] for r in sim_runs)[0]
-    med_live = sorted(r["delivery_time_median_min"] for r in live_runs)[0]
+    med_sim = statistics.median(r["delivery_time_median_min"] for r in sim_runs)
+    med_live = statistics.median(r["delivery_time_median_min"] for r in live_runs)
     assert abs(med_live - med_sim) <= 0.35 * max(med_sim, med_live) + 1.0, (med_sim, med_live)
     assert sum(r["lost"] for r in live_runs) == 0
 
 
-def test_examples_paper_toml_is_accepted_by_run() -> None:
+def test_examples_paper_toml_is_read_by_run(tmp_path) -> None:
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run(
+    with open(os.path.join(here, "examples", "paper.toml")) as f:
+        paper = f.read()
+    small = paper.replace("uavs = 25", "uavs = 2").replace("tau_min = 20.0", "tau_min = 3.0")
+    assert small.count("uavs = 2 ") == 1 and "tau_min = 3.0" in small
+    toml = tmp_path / "small.toml"
+    toml.write_text(small)
+    bad = subprocess.run(
         [*FLEET, "run", "--config", os.path.join(here, "examples", "paper.toml"), "--hours", "-1"],
         capture_output=True,
         text=True,
         timeout=60,
     )
-    assert out.returncode == 2 and "hours" in out.stderr
+    assert bad.returncode == 2 and "hours" in bad.stderr
+    out = subprocess.run(
+        [*FLEET, "run", "--config", str(toml), "--hours", "0.05", "--speedup", "100", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    conf = json.loads(out.stdout)["config"]
+    # values only the TOML sets (the flags' defaults differ), and the rest of Table 1 with them
+    assert (conf["uavs"], conf["tau_min"]) == (2, 3.0)
+    assert (conf["distance_min_m"], conf["distance_max_m"]) == (1000.0, 6000.0)
+    assert len(conf["soh"]) == 2
+
+
+@pytest.mark.asyncio
+async def test_home_places_the_fc_and_the_emulated_vehicles() -> None:
+    from fleet_controller.core.errors import ConfigError
+    from fleet_controller.runtime.fleet import open_fleet
+
+    sim = SimConfig(uavs=2, tau_min=30.0, seed=1)
+    cfg = LiveConfig(sim=sim, hours=0.01, speedup=50.0, home=(47.397742, 8.545594, 488.0))
+    async with open_fleet(cfg) as run:
+        for s in run.agents:
+            lat, lon, alt = s.vehicle.home
+            assert (round(lat, 5), round(lon, 5), round(alt)) == (47.39774, 8.54559, 488)
+    with pytest.raises(ConfigError, match="--connect"):
+        LiveConfig(sim=sim, home=(47.0, 8.0), connect=("udpin:127.0.0.1:1",))
+    with pytest.raises(ConfigError, match="home"):
+        LiveConfig(sim=sim, home=(95.0, 8.0))
+
+
+@pytest.mark.asyncio
+async def test_geojson_export_of_a_run(tmp_path) -> None:
+    from fleet_controller.core.geo import ground_distance_m
+    from fleet_controller.ui.geojson import GeoJsonExport
+
+    sim = SimConfig(uavs=2, tau_min=3.0, seed=2, distance_min_m=500.0, distance_max_m=1500.0)
+    out = tmp_path / "run.geojson"
+    export = GeoJsonExport(out)
+    try:
+        m = await asyncio.wait_for(
+            run_live(LiveConfig(sim=sim, hours=0.5, speedup=200.0), on_start=export.attach), 120
+        )
+    finally:
+        await export.close()
+    g = json.loads(out.read_text())
+    assert g["type"] == "FeatureCollection"
+    kinds: dict[str, list] = {}
+    for f in g["features"]:
+        kinds.setdefault(f["properties"]["kind"], []).append(f)
+    (fc,) = kinds["fc"]
+    lon0, lat0 = fc["geometry"]["coordinates"]
+    customers = kinds["customer"]
+    assert len(customers) == m["orders"]
+    delivered = [c for c in customers if c["properties"]["status"] == "delivered"]
+    assert len(delivered) == m["delivered"] > 0
+    for c in customers:  # at the order's distance from the FC
+        lon, lat = c["geometry"]["coordinates"]
+        d = ground_distance_m(lat0, lon0, lat, lon)
+        assert 500.0 - 1.0 <= d <= 1500.0 + 1.0
+    tracks = kinds["track"]
+    assert tracks and all(f["geometry"]["type"] == "LineString" for f in tracks)
+    for c in delivered:  # each delivered customer was visited by its UAV's track
+        lon, lat = c["geometry"]["coordinates"]
+        (t,) = [f for f in tracks if f["properties"]["uav_id"] == c["properties"]["uav_id"]]
+        near = min(ground_distance_m(lat, lon, y, x) for x, y in t["geometry"]["coordinates"])
+        assert near < 60.0, near
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="--geojson"):  # under a file: not a directory
+        GeoJsonExport(tmp_path / "file" / "x.geojson")

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from fleet_controller.policy import (
+from fleet_controller.core.policy import (
     PAPER_MEAN,
     PAPER_SCALE,
     LinearSvmPolicy,

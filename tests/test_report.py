@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from fleet_controller import cli
-from fleet_controller._report_figures import HEATMAP_D, HEATMAP_M, mean_ci95, soh_of_winner
-from fleet_controller.artefacts import FleetPolicies
-from fleet_controller.config import SimConfig
-from fleet_controller.policy import LinearSvmPolicy
-from fleet_controller.report import build_report
+from fleet_controller.core.config import SimConfig
+from fleet_controller.core.policy import LinearSvmPolicy
+from fleet_controller.experiments.figures import HEATMAP_D, HEATMAP_M, mean_ci95, soh_of_winner
+from fleet_controller.experiments.report import build_report
 from fleet_controller.sim import Simulation
+from fleet_controller.sim.artefacts import FleetPolicies
 
 SMALL = ["--weeks", "0.15", "--uavs", "6", "--no-progress", "--workers", "1"]
 FIGURES = {
@@ -67,7 +67,7 @@ def test_summary_puts_medians_next_to_the_papers_numbers(sweep_dir: Path) -> Non
     cells = [c.strip() for c in lines[0].strip("|").split("|")]
     assert cells[2] == "2" and cells[5] == "≈ 3600" and cells[7] == "≈ 17"
     # medians recomputed from the records
-    from fleet_controller.sweep import load_records
+    from fleet_controller.experiments.sweep import load_records
 
     rows = [
         r

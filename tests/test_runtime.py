@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import json
 from contextlib import AsyncExitStack
 
 import pytest
 
-from fleet_controller.agent import UavState
-from fleet_controller.bus import InProcessBus
-from fleet_controller.clock import ScaledClock
-from fleet_controller.config import SimConfig
-from fleet_controller.live import LiveConfig, LiveRun, run_live
-from fleet_controller.messages import Award, Bid, BidKind, DeliveryReport, Message, UavStatus
+from fleet_controller.core.agent import UavState
+from fleet_controller.core.config import SimConfig
+from fleet_controller.core.messages import Award, Bid, BidKind, DeliveryReport, Message, UavStatus
 from fleet_controller.runtime import AgentService
+from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.live import LiveConfig, LiveRun, run_live
 from fleet_controller.sim import build_agents, fleet_soh
 from fleet_controller.testing import FakeVehicle
+from fleet_controller.transports.bus import InProcessBus
 
 pytestmark = pytest.mark.asyncio
 
@@ -88,6 +90,7 @@ async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
     bus = TapBus()
     holder: dict[str, LiveRun] = {}
     gaps: list[float] = []
+    reserves: list[float | None] = []  # threshold used minus the paper's, per abort
 
     async def watch() -> None:
         while "run" not in holder:
@@ -100,8 +103,8 @@ async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
                     truth = s.vehicle.battery_model.soc_percent
                     paper = s.agent.xi * s.agent.attempt.soc_takeoff_percent
                     used = s.abort_threshold_percent
-                    assert used is not None and 0.0 <= used - paper < 1.5  # landing reserve
-                    gaps.append(truth - used)
+                    reserves.append(None if used is None else used - paper)
+                    gaps.append(truth - (paper if used is None else used))
 
     task = asyncio.create_task(watch())
     # 600x: at higher speedups a few ms of event-loop latency on a busy machine are many sim
@@ -110,9 +113,12 @@ async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
         sim, hours=2.0, speedup=600.0, bus=bus, on_start=lambda r: holder.update(run=r)
     )
     task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task  # an error inside the watcher fails the test here
     assert m["delivered"] > 3 and m["lost"] == 0
     _accounted(m)
     assert gaps, "no abort happened"
+    assert all(r is not None and 0.0 <= r < 1.5 for r in reserves), reserves  # landing reserve
     # the abort is acted on within ~1 s of sim time of the crossing (0.12 %/s at worst)
     assert max(abs(g) for g in gaps) < 0.15, gaps
     assert all(not v.lost for v in vs)
@@ -167,7 +173,9 @@ async def test_command_never_acked_fails_cleanly_and_the_order_goes_back() -> No
     given_back = released[0].order_id
     awards = [x for x in bus.log if isinstance(x, Award)]
     assert any(a.order_id == given_back and a.uav_id == 0 for a in awards)
-    assert sum(a.uav_id == 1 for a in awards) == 1
+    # UAV 1 stood down for its fault cooldown (1800 s) before it could win again
+    assert sum(a.uav_id == 1 for a in awards) == len(released)
+    assert all(b.time_s - a.time_s >= 1800.0 for a, b in itertools.pairwise(released))
     assert m["delivered"] + m["aborted"] > 0
     _accounted(m)
 
@@ -227,3 +235,39 @@ async def test_reservations_fly_in_the_loop_and_never_hold_a_parcel_forever() ->
         if s.agent.state is UavState.PREPARE:
             assert s.agent.reserved_until_s >= end_s - 120.0
     _accounted(m)
+
+
+@pytest.mark.asyncio
+async def test_vehicle_clocks_off_the_speedup_are_named(caplog: pytest.LogCaptureFixture) -> None:
+    import dataclasses
+
+    from fleet_controller.core.vehicle import PositionSample
+    from fleet_controller.runtime.fleet import check_vehicle_clocks
+
+    @dataclasses.dataclass
+    class Ticking:  # a vehicle whose clock runs at ``rate`` times the wall clock
+        uav_id: int
+        rate: float
+        position: PositionSample | None = None
+
+        async def tick(self) -> None:
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            while True:
+                t = (loop.time() - t0) * self.rate
+                self.position = PositionSample(
+                    lat_deg=-35.0, lon_deg=149.0, alt_amsl_m=0.0, relative_alt_m=0.0, time_s=t
+                )
+                await asyncio.sleep(0.02)
+
+    vehicles = [Ticking(0, 10.0), Ticking(1, 200.0)]
+    tasks = [asyncio.create_task(v.tick()) for v in vehicles]
+    try:
+        with caplog.at_level("WARNING"):
+            rates = await check_vehicle_clocks(vehicles, 200.0)  # type: ignore[arg-type]
+    finally:
+        for t in tasks:
+            t.cancel()
+    assert rates[0] == pytest.approx(10.0, rel=0.3) and rates[1] == pytest.approx(200.0, rel=0.3)
+    warned = [r.getMessage() for r in caplog.records if "its clock runs at" in r.getMessage()]
+    assert len(warned) == 1 and warned[0].startswith("UAV 0:") and "--speedup 200" in warned[0]

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from fleet_controller.config import SimConfig
-from fleet_controller.metrics import METRIC_KEYS
+from fleet_controller.core.config import SimConfig
+from fleet_controller.core.metrics import METRIC_KEYS
 from fleet_controller.sim import Simulation, run_trial
 
 DAY = 1 / 7

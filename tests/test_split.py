@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -23,12 +24,21 @@ import pytest
 import pytest_asyncio
 
 import mav_sim
-from fleet_controller.config import SimConfig
-from fleet_controller.live import free_udp_base_port
-from fleet_controller.messages import DeliveryReport, OrderRejected, OrderRequest
-from fleet_controller.mqtt import MqttBus
+from fleet_controller.core.config import SimConfig
+from fleet_controller.core.messages import (
+    Award,
+    DeliveryReport,
+    OrderRejected,
+    OrderRequest,
+    UavState,
+    UavStatus,
+)
+from fleet_controller.core.policy import LinearSvmPolicy
+from fleet_controller.runtime.fleet import EMULATOR_PARAMS
+from fleet_controller.runtime.live import free_udp_base_port
 from fleet_controller.sim import fleet_soh, order_schedule
-from fleet_controller.store import OrderStore
+from fleet_controller.transports.mqtt import MqttBus
+from fleet_controller.transports.store import OrderStore
 
 pytestmark = pytest.mark.network
 
@@ -41,9 +51,9 @@ HANG_S = 120.0  # only against hangs
 EXPERIMENT = ["--uavs", str(UAVS), "--seed", str(SEED), "--tau", str(TAU_MIN)]
 
 
-def _sim() -> SimConfig:
+def _sim(hours: float = HOURS) -> SimConfig:
     return SimConfig.from_mapping(
-        {"uavs": UAVS, "seed": SEED, "tau_min": TAU_MIN, "weeks": HOURS / 168.0}
+        {"uavs": UAVS, "seed": SEED, "tau_min": TAU_MIN, "weeks": max(hours, HOURS) / 168.0}
     )
 
 
@@ -116,22 +126,26 @@ async def procs(tmp_path: Path) -> AsyncIterator[Procs]:
 
 
 @contextlib.asynccontextmanager
-async def emulated_fleet(n: int = UAVS) -> AsyncIterator[mav_sim.EmulatedFleet]:
+async def emulated_fleet(
+    n: int = UAVS, speedup: float = SPEEDUP
+) -> AsyncIterator[mav_sim.EmulatedFleet]:
     sim = _sim()
     cfg = mav_sim.EmulatorConfig(
         n_vehicles=n,
         base_port=free_udp_base_port(n),
-        speedup=SPEEDUP,
+        speedup=speedup,
         seed=SEED,
         soh=tuple(float(s) for s in fleet_soh(sim)[:n]),
         energy=sim.energy,
-        auto_disarm_s=0.5,
+        params=EMULATOR_PARAMS["px4"],  # as `fleet emulate` and `fleet run` set them
     )
     async with mav_sim.EmulatedFleet(cfg) as fleet:
         yield fleet
 
 
-def start_agents(procs: Procs, fleet: mav_sim.EmulatedFleet, url: str, state: Path) -> None:
+def start_agents(
+    procs: Procs, fleet: mav_sim.EmulatedFleet, url: str, state: Path, speedup: float = SPEEDUP
+) -> None:
     for i, ep in enumerate(fleet.endpoints):
         procs.spawn(
             f"agent{i}",
@@ -143,14 +157,16 @@ def start_agents(procs: Procs, fleet: mav_sim.EmulatedFleet, url: str, state: Pa
             "--mqtt",
             url,
             "--speedup",
-            str(SPEEDUP),
+            str(speedup),
             "--state-dir",
             str(state),
             *EXPERIMENT,
         )
 
 
-def fc_argv(url: str, store: Path, *extra: str) -> list[str]:
+def fc_argv(
+    url: str, store: Path, *extra: str, speedup: float = SPEEDUP, hours: float = HOURS
+) -> list[str]:
     return [
         "fc",
         "--mqtt",
@@ -158,9 +174,9 @@ def fc_argv(url: str, store: Path, *extra: str) -> list[str]:
         "--store",
         str(store),
         "--speedup",
-        str(SPEEDUP),
+        str(speedup),
         "--hours",
-        str(HOURS),
+        str(hours),
         "--json",
         *EXPERIMENT,
         *extra,
@@ -211,7 +227,7 @@ def check_store(store_path: Path, horizon_s: float) -> list[Any]:
     """Every seeded order up to the horizon is stored once; histories are consistent."""
     with OrderStore(store_path) as store:
         orders = store.load()
-    arrival = order_schedule(_sim())[0]
+    arrival = order_schedule(_sim(horizon_s / 3600.0))[0]
     expected = set(np.flatnonzero(arrival <= horizon_s).tolist())
     generated = [s.order.order_id for s in orders if s.source == "generated"]
     assert len(generated) == len(set(generated))
@@ -224,7 +240,7 @@ def check_store(store_path: Path, horizon_s: float) -> list[Any]:
                 assert holder is None, f"order {s.order.order_id} awarded twice: {s.history}"
                 assert delivered == 0
                 holder = uav
-            elif event in ("returned", "released", "lost"):
+            elif event in ("returned", "released", "lost", "reclaimed", "missing"):
                 holder = None
             elif event == "delivered":
                 delivered += 1
@@ -335,6 +351,136 @@ async def test_fc_killed_and_restarted_resumes(
     ]
     assert late_awards, "no award after the restart"
     check_reports(obs)
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_an_agent_killed_for_good_loses_its_order_to_another_uav(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path
+) -> None:
+    """Issue 13.2: SIGKILL an agent in mid-mission and never restart it."""
+    store = tmp_path / "fc.sqlite"
+    async with emulated_fleet() as fleet, Observer(mqtt_broker.url) as obs:
+        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state")
+        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store))
+
+        def in_flight() -> tuple[int, int] | None:
+            """A UAV flying an easy order (so another UAV will deliver it)."""
+            awards: dict[int, Award] = {}
+            for msg in list(obs.messages):
+                if isinstance(msg, Award):
+                    awards[msg.uav_id] = msg
+                elif isinstance(msg, UavStatus) and msg.state is UavState.DELIVER:
+                    a = awards.get(msg.uav_id)  # its status after its latest award
+                    if a is not None and a.distance_m < 3500 and a.mass_kg < 3.0:
+                        return msg.uav_id, a.order_id
+            return None
+
+        await obs.wait_for(lambda: in_flight() is not None, "a UAV flying an easy order")
+        picked = in_flight()
+        assert picked is not None
+        uid, order_id = picked
+        procs.procs[uid].kill()  # agents were spawned first, in UAV order
+        assert await procs.wait(procs.procs[uid]) == -signal.SIGKILL
+        delivered_before_kill = any(
+            r.order_id == order_id and r.uav_id == uid and r.outcome == "delivered"
+            for r in obs.of(DeliveryReport)
+        )
+        rc = await procs.wait(fc)
+        assert rc == 0, procs.log("fc")
+    m = fc_result(procs, "fc")
+    assert uid in m["missing"]
+    orders = {s.order.order_id: s for s in check_store(store, HOURS * 3600)}
+    history = orders[order_id].history
+    events = [e for _, e, _ in history]
+    if delivered_before_kill:  # lost the race on a loaded machine: it had just delivered
+        assert events.count("delivered") == 1 and orders[order_id].uav_id == uid, history
+        assert m["orders"] == m["delivered"] + m["pending"]
+        check_reports(obs)
+        return
+    assert "missing" in events, history
+    later = [u for _, e, u in history[events.index("missing") :] if e == "allocated"]
+    assert later and uid not in later, history  # flown again, by another UAV
+    assert orders[order_id].status == "delivered" and orders[order_id].uav_id != uid, history
+    assert m["orders"] == m["delivered"] + m["pending"]
+    check_reports(obs)
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_agents_killed_in_flight_and_restarted_lose_nothing(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path
+) -> None:
+    """Issue 13: SIGKILL agents at random instants of their missions, restart each 0.3 s
+    later with the same state directory: no vehicle lost, every order accounted for once,
+    the policy intact, the restarted agents flying on."""
+    store, state = tmp_path / "fc.sqlite", tmp_path / "state"
+    # A restart takes the agent about a wall second (Python, the MQTT session, the link's
+    # readiness): 400 sim s at 400x, hovering leaderless; 100x keeps it realistic. The
+    # issue's own scenario (300x, 10 kills) runs with FLEET_TEST_KILLS=10
+    # FLEET_TEST_KILL_SPEEDUP=300 FLEET_TEST_KILL_HOURS=4.
+    kills_wanted = int(os.environ.get("FLEET_TEST_KILLS", "6"))
+    speedup = float(os.environ.get("FLEET_TEST_KILL_SPEEDUP", "100"))
+    hours = float(os.environ.get("FLEET_TEST_KILL_HOURS", "1"))
+    rng = random.Random(int(os.environ.get("FLEET_TEST_KILL_SEED", "13")))
+    kills: list[tuple[int, str]] = []
+    async with emulated_fleet(speedup=speedup) as fleet, Observer(mqtt_broker.url) as obs:
+        start_agents(procs, fleet, mqtt_broker.url, state, speedup)
+        agents = {i: procs.procs[i] for i in range(UAVS)}
+        lives = dict.fromkeys(range(UAVS), 1)
+        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store, speedup=speedup, hours=hours))
+        for _ in range(kills_wanted):
+
+            def ready(i: int) -> bool:  # its latest life is up (and has resumed)
+                err = tmp_path / f"agent{i}.err"
+                return err.read_text(errors="replace").count(": ready on ") >= lives[i]
+
+            def flying() -> int | None:
+                for i in range(UAVS):
+                    st = fleet.state(i)
+                    if st.armed and st.relative_alt_m > 1.0 and ready(i):
+                        return i
+                return None
+
+            try:
+                await obs.wait_for(lambda: flying() is not None, "a vehicle in the air", 60)
+            except AssertionError:
+                break  # the run is over
+            await asyncio.sleep(rng.uniform(0.0, 0.6))  # somewhere in its mission
+            uid = flying()
+            if uid is None or fc.poll() is not None:
+                continue
+            before = fleet.state(uid)
+            agents[uid].kill()
+            assert await procs.wait(agents[uid]) == -signal.SIGKILL
+            kills.append(
+                (uid, f"{before.relative_alt_m:.0f} m, {before.mode}, {before.soc_percent:.0f} %")
+            )
+            await asyncio.sleep(0.3)
+            lives[uid] += 1
+            agents[uid] = procs.spawn(
+                f"agent{uid}",
+                "agent", "--uav-id", str(uid), "--mavlink", fleet.endpoints[uid].pymavlink_url,
+                "--mqtt", mqtt_broker.url, "--speedup", str(speedup), "--state-dir", str(state),
+                *EXPERIMENT,
+            )  # fmt: skip
+        rc = await procs.wait(fc)
+        assert rc == 0, procs.log("fc")
+        await procs.stop_all()
+        states = [fleet.state(i) for i in range(UAVS)]
+    assert len(kills) >= 2, kills
+    assert not any(st.lost for st in states), (kills, states)
+    m = fc_result(procs, "fc")
+    assert m["lost"] == 0, (kills, m)
+    assert m["orders"] == m["delivered"] + m["pending"]
+    check_store(store, hours * 3600)
+    check_reports(obs)
+    for uid, _ in kills:
+        agent = fc_result(procs, f"agent{uid}")  # the restarted agent's own summary
+        assert agent["airborne_at_end"] == [], procs.log(f"agent{uid}")
+        assert "Traceback" not in procs.log(f"agent{uid}")
+        LinearSvmPolicy.from_state(json.loads((state / f"uav-{uid:02d}.json").read_text()))
+        assert not (state / f"uav-{uid:02d}.mission.json.bad").exists()
 
 
 @pytest.mark.asyncio

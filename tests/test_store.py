@@ -12,12 +12,17 @@ from pathlib import Path
 
 import pytest
 
-from fleet_controller._exceptions import FleetError
-from fleet_controller.auction import WinnerRule
-from fleet_controller.fc import FulfilmentCentre
-from fleet_controller.messages import Bid, BidKind, OrderRequest
-from fleet_controller.orders import Order
-from fleet_controller.store import OrderStore, StoredOrder, StoreError, validate_order_request
+from fleet_controller.core.auction import WinnerRule
+from fleet_controller.core.errors import FleetError
+from fleet_controller.core.fc import FulfilmentCentre, OrderRecord
+from fleet_controller.core.messages import Bid, BidKind, OrderRequest
+from fleet_controller.core.orders import Order
+from fleet_controller.transports.store import (
+    OrderStore,
+    StoredOrder,
+    StoreError,
+    validate_order_request,
+)
 
 _WAIT_S = 30.0  # generous; only there so that a broken child cannot hang the run
 
@@ -194,8 +199,8 @@ def test_restore_into_refuses_a_different_order(tmp_path: Path) -> None:
 _WRITER = textwrap.dedent(
     """
     import sys
-    from fleet_controller.orders import Order
-    from fleet_controller.store import OrderStore
+    from fleet_controller.core.orders import Order
+    from fleet_controller.transports.store import OrderStore
 
     path, total = sys.argv[1], int(sys.argv[2])
     with OrderStore(path) as store:
@@ -313,3 +318,52 @@ def test_invalid_order_requests_give_a_reason(data: object, reason: str) -> None
     got = validate_order_request(data, distance_range_m=(1000, 6000), mass_range_kg=(0.5, 5))
     assert isinstance(got, str)
     assert reason in got
+
+
+def test_save_and_write_meta_commit_meta_with_the_order(store: OrderStore) -> None:
+    fc = FulfilmentCentre(WinnerRule.HIGHEST)
+    fc.add_order(_order(0))
+    store.add(_order(0))
+    task = fc.announce(2.0, uavs_at_fc=1)
+    assert task is not None
+    fc.resolve(task, [Bid(task_id=task.task_id, uav_id=3, value=1.0)])
+    store.save(fc.records[0], meta={"awards": 1, "dropped": {"duplicate": 2}})
+    store.write_meta({"a": 1, "b": [1, 2]})
+    assert store.meta() == {"awards": 1, "dropped": {"duplicate": 2}, "a": 1, "b": [1, 2]}
+    with pytest.raises(StoreError):  # an unknown order: neither the row nor the meta
+        store.save(_record(9), meta={"x": 1})
+    assert store.get_meta("x") is None
+
+
+def _record(i: int) -> OrderRecord:
+    return OrderRecord(order=_order(i))
+
+
+def test_nothing_unvalidated_reaches_sqlite(store: OrderStore) -> None:
+    with pytest.raises(ValueError, match="not valid Unicode"):
+        store.add(_order(0), "submitted", request_id="\ud800")
+    assert len(store) == 0
+    with pytest.raises(ValueError):
+        Order(order_id=1, arrival_s=0.0, distance_m=10**400, mass_kg=1.0)
+    with pytest.raises(ValueError):
+        Order(order_id=1, arrival_s=math.nan, distance_m=1000.0, mass_kg=1.0)
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        ("[" * 500 + "]" * 500, "nested deeper"),
+        ("[" * 100_000 + "]" * 100_000, "too large"),
+        ('{"distance_m": 1' + "0" * 400 + ', "mass_kg": 1}', "an integer of 401 digits"),
+        ({"distance_m": 10**400, "mass_kg": 1}, "distance_m must be <="),
+        ('{"distance_m": 1e400, "mass_kg": 1}', "distance_m must be finite, got inf"),
+        ('{"distance_m": 2000, "mass_kg": 1, "request_id": "\\ud800"}', "lone surrogates"),
+        ('{"distance_m": 2000, "mass_kg": 1, "mass_kg": 2}', "duplicate key"),
+        ({"distance_m": 2000, "mass_kg": 1, "request_id": "x" * 129}, "at most 128"),
+    ],
+)
+def test_hostile_order_requests_give_a_bounded_reason(data: object, reason: str) -> None:
+    got = validate_order_request(data)
+    assert isinstance(got, str)
+    assert reason in got
+    assert len(got) < 300

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 
 from fleet_controller import cli
-from fleet_controller._sweep_exec import Progress
-from fleet_controller._sweep_records import NONDETERMINISTIC_COLUMNS, record_files
-from fleet_controller.config import SimConfig
+from fleet_controller.core.config import SimConfig
+from fleet_controller.experiments.executor import Progress
+from fleet_controller.experiments.records import NONDETERMINISTIC_COLUMNS, record_files
+from fleet_controller.experiments.sweep import SweepSpec, load_records, plan, run_sweep
 from fleet_controller.sim import run_trial
-from fleet_controller.sweep import SweepSpec, load_records, plan, run_sweep
 
 SMALL = ["--weeks", "0.1", "--uavs", "8", "--no-progress"]
 GRID = ["--tau", "10,20", "--strategy", "least-confident,most-confident,threshold-80"]
@@ -113,6 +113,7 @@ def test_sigint_stops_cleanly_with_exit_130(tmp_path: Path) -> None:
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     assert 1 <= len(record_files(tmp_path)) < 40
+    assert f"Resume with: fleet sweep --out {tmp_path} --tau 6,8" in err, err  # the same command
 
 
 def test_local_pool_and_dask_local_cluster_give_identical_records(tmp_path: Path) -> None:

@@ -8,25 +8,26 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+import itertools
 import math
 import socket
 from collections.abc import AsyncIterator
 from typing import Any
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 import mav_sim
-from fleet_controller._exceptions import CommandRejected, LinkTimeout
-from fleet_controller.clock import ScaledClock
-from fleet_controller.mavlink import (
+from fleet_controller.core.errors import CommandRejected, LinkTimeout
+from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.testing import FakeVehicle, check_vehicle
+from fleet_controller.transports.mavlink import (
     LinkConfig,
     MavlinkLink,
     MavlinkVehicle,
     VehicleConfig,
-    mavlink2,
     parse_url,
 )
-from fleet_controller.testing import FakeVehicle, check_vehicle
 
 pytestmark = pytest.mark.asyncio
 
@@ -274,11 +275,11 @@ async def test_duplicate_foreign_and_progress_acks_are_harmless() -> None:
         if msg.command == 400:
             peer.ack(400, 0, target=99)  # for another GCS: ignored
             peer.ack(21, 0)  # for a command nobody waits for: ignored
-            if msg.confirmation == 0:
-                peer.ack(400, 5)  # IN_PROGRESS: keep waiting
-                return
-            peer.ack(400, 0)
-            peer.ack(400, 0)  # a duplicate
+            peer.ack(400, 5)  # IN_PROGRESS: stop resending, wait for the final result
+            loop = asyncio.get_running_loop()
+            # the final ACK comes after several per-try waits (0.1 s each)
+            loop.call_later(0.5, peer.ack, 400, 0)
+            loop.call_later(0.5, peer.ack, 400, 0)  # a duplicate
         elif msg.command == 21:
             peer.ack(21, 2)  # DENIED
 
@@ -286,7 +287,8 @@ async def test_duplicate_foreign_and_progress_acks_are_harmless() -> None:
         peer.answer = answer
         async with await link.vehicle(config=NO_STREAMS) as v:
             await v.arm()
-            assert len(_commands(peer, 400)) == 2  # the IN_PROGRESS made it retry once
+            assert len(_commands(peer, 400)) == 1  # IN_PROGRESS: no resend, no timeout
+            await asyncio.sleep(0.05)
             await v.arm()  # the leftover duplicate does not confuse the next one
             with pytest.raises(CommandRejected) as info:
                 await v.land()
@@ -433,3 +435,126 @@ async def test_fake_vehicle_faults() -> None:
         await v.wait_ready()
         assert [name for _, name, _ in v.commands] == ["arm", "arm", "arm", "land"]
         assert v.status.armed
+
+
+# ---------------------------------------------------------------------------- sanity checks
+
+
+async def _positions(v: MavlinkVehicle, n: int) -> list[float]:
+    out: list[float] = []
+    async with asyncio.timeout(10), contextlib.aclosing(v.position_samples()) as it:
+        async for p in it:
+            out.append(p.time_s)
+            if len(out) == n:
+                return out
+    return out
+
+
+@pytest.mark.network
+async def test_one_far_future_stamp_does_not_freeze_telemetry() -> None:
+    async with raw_peer() as (peer, url), MavlinkVehicle.from_url(url, config=NO_STREAMS) as v:
+        task = asyncio.create_task(_positions(v, 4))
+        await asyncio.sleep(0)
+        peer.position(1000)
+        peer.position(2000)
+        peer.position(2**31 - 1, lat=5)  # spoofed: 24 days ahead
+        for ms in (3000, 4000):
+            peer.position(ms)
+        seen = await task
+    assert seen == [1.0, 2.0, 3.0, 4.0]
+    assert v.rejected_samples == {"time_jump": 1}
+
+
+@pytest.mark.network
+async def test_a_vehicle_reboot_is_followed_not_rejected_forever() -> None:
+    async with raw_peer() as (peer, url), MavlinkVehicle.from_url(url, config=NO_STREAMS) as v:
+        task = asyncio.create_task(_positions(v, 6))
+        await asyncio.sleep(0)
+        peer.position(500_000)
+        peer.position(501_000)
+        for ms in range(100, 1100, 100):  # rebooted: its clock starts again near 0
+            peer.position(ms)
+            await asyncio.sleep(0.01)
+        seen = await task
+    assert seen[:2] == [500.0, 501.0]
+    assert all(b > a for a, b in itertools.pairwise(seen))  # still monotonic
+    assert v.rejected_samples["time_backwards"] == FAST_SWITCH - 1
+
+
+FAST_SWITCH = VehicleConfig().timeline_switch_samples
+
+
+@pytest.mark.network
+async def test_soc_rising_in_the_air_is_ignored_but_charging_on_the_ground_is_not() -> None:
+    async with raw_peer() as (peer, url), MavlinkVehicle.from_url(url, config=NO_STREAMS) as v:
+
+        def soc(ms: int, value: float) -> None:
+            peer.send(peer.mav.named_value_float_encode(ms, b"BATT_SOC", value))
+
+        def landed(state: int) -> None:
+            peer.send(peer.mav.extended_sys_state_encode(0, state))
+
+        landed(2)  # in the air
+        await asyncio.sleep(0.05)
+        for ms, value in ((1000, 60.0), (2000, 59.0), (3000, 95.0), (4000, 58.5)):
+            soc(ms, value)
+        await asyncio.sleep(0.1)
+        assert v.battery is not None and v.battery.soc_percent == 58.5
+        landed(1)  # on the charger
+        await asyncio.sleep(0.05)
+        soc(5000, 70.0)
+        await asyncio.sleep(0.1)
+    assert v.battery.soc_percent == 70.0
+    assert v.rejected_samples == {"soc_rise_in_air": 1}
+
+
+# ---------------------------------------------------------------------------- ACKs, pacing
+
+
+@pytest.mark.network
+async def test_temporarily_rejected_is_retried_with_backoff() -> None:
+    def answer(peer: RawPeer, msg: Any) -> None:
+        if msg.get_type() == "COMMAND_LONG" and msg.command == 400:
+            peer.ack(400, 1 if len(_commands(peer, 400)) < 3 else 0)
+
+    async with raw_peer() as (peer, url), MavlinkVehicle.from_url(url, config=NO_STREAMS) as v:
+        peer.answer = answer
+        await v.arm()
+        assert len(_commands(peer, 400)) == 3
+
+
+async def test_retries_in_the_air_follow_the_speedup_with_a_wall_floor() -> None:
+    fast = MavlinkLink("udpin:127.0.0.1:0", LinkConfig(speedup=300.0))
+    v = MavlinkVehicle(fast, sysid=1)
+    per_try, tries = v._pacing(airborne=True)
+    c = VehicleConfig()
+    assert per_try == c.min_command_timeout_s
+    assert per_try * tries == pytest.approx(c.airborne_deadline_s)  # the wall-clock floor
+    per_try, tries = v._pacing(airborne=False)
+    assert per_try * tries == pytest.approx(5 * 0.5, rel=0.05)  # the same wall budget
+    slow = MavlinkVehicle(MavlinkLink("udpin:127.0.0.1:0"), sysid=1)
+    assert slow._pacing(airborne=True) == (0.5, 20)  # 1x: as before, more tries
+
+
+# ---------------------------------------------------------------------------- discovery
+
+
+@pytest.mark.network
+async def test_duplicate_sysids_are_flagged_and_discovery_says_what_it_found() -> None:
+    async with raw_peer() as (a, url), MavlinkLink(url) as link:
+        await link.wait_sysid(7)
+        assert not link.is_duplicate(7)
+        with pytest.raises(LinkTimeout, match=r"found 1 of 3 vehicles \(sysids \[7\]\) on udpin"):
+            await link.discover(3, timeout_s=0.3)
+        loop = asyncio.get_running_loop()
+        b = RawPeer(sysid=7)
+        await loop.create_datagram_endpoint(lambda: b, local_addr=("127.0.0.1", 0))
+        b.remote = a.remote
+        try:
+            for _ in range(3):
+                b.heartbeat()
+                a.heartbeat()
+                await asyncio.sleep(0.05)
+        finally:
+            b.transport.close()
+        assert link.is_duplicate(7) and link.duplicate_sysids == {7}

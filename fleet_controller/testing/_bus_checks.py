@@ -2,7 +2,7 @@
 
 ``await check_bus(make_bus)`` runs every check against a fresh bus from ``make_bus`` and
 raises ``AssertionError`` naming the check that failed. The contract it checks is the one
-every :class:`~fleet_controller.bus.Bus` promises:
+every :class:`~fleet_controller.transports.bus.Bus` promises:
 
 - every message type round-trips equal (NaN fields compare equal to NaN);
 - a subscription gets only the types it asked for (all types if none);
@@ -26,8 +26,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from contextlib import AbstractAsyncContextManager, asynccontextmanager, suppress
 from typing import Any
 
-from fleet_controller.bus import Bus, topic_for
-from fleet_controller.messages import (
+from fleet_controller.core.messages import (
     Award,
     Bid,
     BidKind,
@@ -38,6 +37,7 @@ from fleet_controller.messages import (
     TaskAnnouncement,
     UavStatus,
 )
+from fleet_controller.transports.bus import Bus, topic_for
 
 __all__ = ["check_bus", "sample_messages"]
 
@@ -58,7 +58,7 @@ def sample_messages() -> list[Message]:
         DeliveryReport(order_id=7, uav_id=3, outcome="delivered", time_s=950.25),
         DeliveryReport(order_id=8, uav_id=4, outcome="aborted"),
         UavStatus(uav_id=3, state="wait", available=True, soc_percent=97.0, time_s=4.0),
-        UavStatus(uav_id=12, state="charge", available=False, reason="low battery: 19 %"),
+        UavStatus(uav_id=12, state="prepare", available=False, reason="low battery: 19 %"),
         OrderRequest(distance_m=2000.0, mass_kg=1.0, bearing_deg=45.0, request_id="r-1"),
         OrderRequest(distance_m=1.5, mass_kg=0.0),
         OrderRejected(

@@ -1,10 +1,12 @@
 """An in-memory Vehicle for fast, deterministic unit tests of the agent runtime.
 
-Physics is the emulator's, simplified: straight lines at the cruise speed
-(``energy.speed_m_s``), climb and descent at fixed rates (horizontal and vertical motion at
-the same time), hover power whatever the motion, charging with the closed-form curve while
-landed, disarmed and at home. State is advanced exactly, segment by segment, to
-``clock.now()`` whenever it is read, so the result does not depend on how often that is.
+Physics is the emulator's (:mod:`energy.flight` and :mod:`energy.geo`, shared with
+``mav_sim``): straight lines at the cruise speed (``energy.EnergyParams.speed_m_s``), climb and
+descent
+at fixed rates (horizontal and vertical motion at the same time), hover power whatever the
+motion, charging with the closed-form curve while landed, disarmed and at home. State is
+advanced exactly, segment by segment, to ``clock.now()`` whenever it is read, so the result
+does not depend on how often that is.
 
 Faults can be injected: :meth:`FakeVehicle.stop_heartbeats` (``status.connected`` goes
 False and nothing is answered), :meth:`FakeVehicle.never_ack` (chosen commands time out
@@ -17,15 +19,27 @@ import asyncio
 import math
 from typing import Any
 
-from energy import DEFAULT_PARAMS, Battery, EnergyParams, discharge_rate_pct_s
-from fleet_controller._exceptions import LinkError, LinkTimeout
-from fleet_controller._mavlink_common import BackgroundTasks, TelemetryState, command_rejected
-from fleet_controller.clock import Clock, ScaledClock
-from fleet_controller.vehicles import BatterySample, LandedState, PositionSample, VehicleStatus
+from energy import (
+    DEFAULT_PARAMS,
+    Battery,
+    EnergyParams,
+    FlightRates,
+    LocalFrame,
+    draw,
+    leg_times_s,
+    move,
+)
+from fleet_controller.core.errors import LinkError, LinkTimeout
+from fleet_controller.core.vehicle import BatterySample, LandedState, PositionSample, VehicleStatus
+from fleet_controller.runtime.clock import Clock, ScaledClock
+from fleet_controller.transports.vehicle_base import (
+    BackgroundTasks,
+    TelemetryState,
+    command_rejected,
+)
 
 __all__ = ["FakeVehicle"]
 
-_EARTH_RADIUS_M = 6378137.0
 _HOME_RADIUS_M = 5.0
 _EPS = 1e-9
 #: Fake command names -> the MAV_CMD they stand for (CommandRejected.command).
@@ -47,7 +61,7 @@ DENIED = 2
 
 
 class FakeVehicle(TelemetryState):
-    """An in-memory aircraft implementing :class:`~fleet_controller.vehicles.Vehicle`.
+    """An in-memory aircraft implementing :class:`~fleet_controller.core.vehicle.Vehicle`.
 
     Parameters
     ----------
@@ -105,8 +119,7 @@ class FakeVehicle(TelemetryState):
         self.autopilot = autopilot
         self.clock: Clock = clock if clock is not None else ScaledClock(1.0)
         self._home = (float(home[0]), float(home[1]), float(home[2]))
-        self._m_per_deg_lat = math.radians(1.0) * _EARTH_RADIUS_M
-        self._m_per_deg_lon = self._m_per_deg_lat * math.cos(math.radians(home[0]))
+        self._frame = LocalFrame(self._home[0], self._home[1])
         self.battery_model = Battery(soh, soc_percent, energy)
         self.energy = energy
         self.climb_rate_m_s = climb_rate_m_s
@@ -212,16 +225,10 @@ class FakeVehicle(TelemetryState):
 
     def latlon(self) -> tuple[float, float]:
         """Current ``(lat_deg, lon_deg)``."""
-        return (
-            self._home[0] + self.n / self._m_per_deg_lat,
-            self._home[1] + self.e / self._m_per_deg_lon,
-        )
+        return self._frame.to_global(self.n, self.e)
 
     def _to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
-        return (
-            (lat_deg - self._home[0]) * self._m_per_deg_lat,
-            (lon_deg - self._home[1]) * self._m_per_deg_lon,
-        )
+        return self._frame.to_local(lat_deg, lon_deg)
 
     # ------------------------------------------------------------------ physics
 
@@ -243,32 +250,26 @@ class FakeVehicle(TelemetryState):
             dt -= self._step(dt)
 
     def _step(self, dt: float) -> float:
-        tn, te, tu = self._target
-        dn, de, du = tn - self.n, te - self.e, tu - self.u
-        dh = math.hypot(dn, de)
-        speed = self.energy.speed_m_s
-        th = dh / speed if dh > 1e-6 else 0.0
-        vrate = self.climb_rate_m_s if du > 0 else self.descent_rate_m_s
-        tv = abs(du) / vrate if abs(du) > 1e-6 else 0.0
+        rates = FlightRates(
+            speed_m_s=self.energy.speed_m_s,
+            climb_m_s=self.climb_rate_m_s,
+            descent_m_s=self.descent_rate_m_s,
+        )
+        pos = (self.n, self.e, self.u)
+        th, tv = leg_times_s(pos, self._target, rates)
         seg = max(th, tv)
         if seg == 0.0:
             if self._arrive():
                 return 0.0
             seg = math.inf  # holding
         step = min(dt, seg)
-        rate = float(discharge_rate_pct_s(self.payload_kg, self.battery_model.soh, self.energy))
+        _, rate = draw(self.payload_kg, self.battery_model.soh, self.energy)
         to_empty = max(self.battery_model.soc_percent, 0.0) / rate
         dying = to_empty <= step
         step = min(step, to_empty)
-        if th > 0:
-            f = min(step / th, 1.0)
-            self.n += dn * f
-            self.e += de * f
-            self._speed = speed
-        else:
-            self._speed = 0.0
-        if tv > 0:
-            self.u = tu if step >= tv else self.u + math.copysign(vrate, du) * step
+        motion = move(pos, self._target, step, rates)
+        self.n, self.e, self.u = motion.position
+        self._speed = math.hypot(motion.velocity[0], motion.velocity[1])
         self.battery_model.discharge(step, self.payload_kg)
         if dying:
             self._crash()
@@ -315,6 +316,11 @@ class FakeVehicle(TelemetryState):
     def home(self) -> tuple[float, float, float]:
         """``(lat_deg, lon_deg, alt_amsl_m)`` of home."""
         return self._home
+
+    @property
+    def rejected_samples(self) -> dict[str, int]:
+        """Implausible samples ignored: the fake makes none."""
+        return {}
 
     @property
     def status(self) -> VehicleStatus:

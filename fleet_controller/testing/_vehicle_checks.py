@@ -1,11 +1,13 @@
 """The conformance suite of the Vehicle seam (like trio's ``check_*`` stream suites).
 
 ``await check_vehicle(make_vehicle)`` flies one delivery with any
-:class:`~fleet_controller.vehicles.Vehicle` implementation and checks what the agent
-runtime relies on: readiness, refusals, arming, takeoff, a goto ~500 m away, payload,
-battery falling in flight and rising on the charger, RTL landing at home and disarming,
-telemetry iterators with strictly increasing ``time_s`` that end when the vehicle closes,
-and (given a way to silence the vehicle) heartbeat loss and unanswered commands.
+:class:`~fleet_controller.core.vehicle.Vehicle` implementation and checks what the agent
+runtime relies on: readiness, early commands that move nothing, arming, takeoff, a goto
+~500 m away, payload, battery falling in flight and rising on the charger, RTL landing at
+home and disarming, telemetry iterators with strictly increasing ``time_s`` that end when
+the vehicle closes, no sample of a genuine flight rejected by the sanity checks
+(``rejected_samples``), and (given a way to silence the vehicle) heartbeat loss and
+unanswered commands.
 
 Every wait has a generous timeout against hangs only; nothing asserts on wall time.
 """
@@ -21,8 +23,8 @@ from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from fleet_controller._exceptions import CommandRejected, LinkError, LinkTimeout
-from fleet_controller.vehicles import LandedState, Vehicle
+from fleet_controller.core.errors import CommandRejected, LinkError, LinkTimeout
+from fleet_controller.core.vehicle import LandedState, Vehicle
 
 __all__ = ["CheckReport", "check_vehicle", "distance_m", "offset_m"]
 
@@ -151,12 +153,15 @@ async def check_vehicle(
             _require(v.battery is not None and v.position is not None, "samples when ready")
             _require(v.status.connected and not v.status.armed, "connected, disarmed at start")
             _require(v.autopilot in ("px4", "ardupilot"), f"autopilot name {v.autopilot!r}")
+            _require(dict(v.rejected_samples) == {}, "no implausible samples at start")
             collectors = [
                 tg.create_task(_collect(v.battery_samples(), report.battery_times_s)),
                 tg.create_task(_collect(v.position_samples(), report.position_times_s)),
             ]
             await _fly(v, report, home_lat, home_lon, distance_m_, alt_m, payload_kg,
                        arrive_tolerance_m, expect_charging, timeout_s)  # fmt: skip
+            # a genuine flight has nothing implausible in it (no false alarms)
+            _require(dict(v.rejected_samples) == {}, f"no samples rejected: {v.rejected_samples}")
             if silence is not None:
                 await _check_silence(v, silence, timeout_s)
         # the vehicle is closed: its telemetry iterators must end by themselves
@@ -187,10 +192,22 @@ async def _fly(
     expect_charging: bool,
     timeout_s: float,
 ) -> None:
-    # refusals: no takeoff while disarmed, no goto on the ground
-    await _raises(CommandRejected, v.takeoff(alt_m), "takeoff while disarmed")
-    await _raises(CommandRejected, v.goto(home_lat, home_lon, alt_m), "goto on the ground")
-    _require(not v.status.armed, "still disarmed after the refusals")
+    # Commands out of order move nothing, refused or not: real PX4 ACKs a take-off while
+    # disarmed and real ArduPilot a goto on the ground, and neither leaves the ground.
+    for what, coro in (
+        ("takeoff while disarmed", v.takeoff(alt_m)),
+        ("goto on the ground", v.goto(home_lat, home_lon, alt_m)),
+    ):
+        try:
+            await coro
+        except CommandRejected:
+            pass
+        except LinkError as exc:
+            raise _Failure(f"{what}: {type(exc).__name__}: {exc}") from exc
+    for _ in range(3):
+        p = await _first(v.position_samples(), lambda p: True, timeout_s, "a position sample")
+        _require(p.relative_alt_m < 0.5, f"still on the ground after the early commands ({p!r})")
+    _require(not v.status.armed, "still disarmed after the early commands")
 
     await v.load_payload(payload_kg)
     battery = v.battery

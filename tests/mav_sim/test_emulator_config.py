@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -18,6 +20,8 @@ import mav_sim
         ({"n_vehicles": 300, "port": 14550}, "n_vehicles=300"),
         ({"signing_key": b"short"}, "b'short'"),
         ({"soh": (0.5,), "n_vehicles": 2}, "(0.5,)"),
+        ({"params": (("COM_LOW_BAT_ACT", float("nan")),)}, "nan"),
+        ({"params": (("COM_LOW_BAT_ACT",),)}, "('COM_LOW_BAT_ACT',)"),
     ],
 )
 def test_config_errors_name_the_bad_value(kwargs, needle) -> None:
@@ -26,8 +30,32 @@ def test_config_errors_name_the_bad_value(kwargs, needle) -> None:
     assert needle in str(info.value)
 
 
-def test_mavlink20_is_set() -> None:
-    assert os.environ.get("MAVLINK20") == "1"
+@pytest.mark.asyncio
+async def test_params_set_what_a_defaults_file_would_and_unknown_names_are_refused(
+    udp_ports,
+) -> None:
+    c = mav_sim.EmulatorConfig(port=udp_ports(1), params={"COM_LOW_BAT_ACT": 0.0})
+    assert c.params == (("COM_LOW_BAT_ACT", 0.0),)
+    async with mav_sim.EmulatedFleet(c) as fleet:
+        assert fleet.vehicles[0].params["COM_LOW_BAT_ACT"] == 0.0
+    bad = mav_sim.EmulatorConfig(
+        port=udp_ports(1), autopilot="ardupilot", params={"COM_LOW_BAT_ACT": 0}
+    )
+    with pytest.raises(ValueError, match="'COM_LOW_BAT_ACT' is not a parameter of the ardupilot"):
+        async with mav_sim.EmulatedFleet(bad):
+            pass
+
+
+def test_importing_mav_sim_changes_no_environment_variable() -> None:
+    """mav_sim uses pymavlink.dialects.v20 directly: no MAVLINK20 at import time."""
+    code = (
+        "import os; before = dict(os.environ); import mav_sim, mav_sim._link; "
+        "print(sorted(set(os.environ.items()) ^ set(before.items())))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
 
 
 def test_sysids_and_geo_round_trip() -> None:

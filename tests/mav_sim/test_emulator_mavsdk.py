@@ -1,10 +1,20 @@
-"""MAVSDK 4.x (native) flies every emulated vehicle 1 km out and back (PX4 personality)."""
+"""MAVSDK 4.x (native) flies every emulated vehicle 1 km out and back (PX4 personality).
+
+Like real PX4 (main, 2026), the personality refuses DO_REPOSITION in any COMMAND_INT frame
+but MAV_FRAME_GLOBAL_INT with result 9, so MAVSDK 4.1's ``goto_location`` (frame 0) fails
+against it as against PX4 SITL (and MAVSDK 4.1 sometimes aborts on that ACK, "future_error:
+No associated state"; tests/mav_sim/test_personalities.py checks the refusal with pymavlink).
+The goto is sent in frame 5 from a second pymavlink GCS socket instead (the vehicle answers
+every address that talks to it, like PX4 SITL's UDP links).
+"""
 
 from __future__ import annotations
 
 import asyncio
+import socket
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 pytest.importorskip("mavsdk")
 
@@ -32,6 +42,29 @@ async def _wait_for(predicate, stream, timeout_s: float):
     return await asyncio.wait_for(scan(), timeout_s)
 
 
+def _goto_frame5(port: int, sysid: int, lat: float, lon: float, alt_amsl: float) -> int | None:
+    """COMMAND_INT DO_REPOSITION in MAV_FRAME_GLOBAL_INT from a second GCS; its ACK result."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(0.2)
+        mav = mavlink2.MAVLink(None, srcSystem=246, srcComponent=190)
+        frame = mav.command_int_encode(
+            sysid, 1, mavlink2.MAV_FRAME_GLOBAL_INT, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0,
+            -1.0, 1.0, 0.0, 0.0, round(lat * 1e7), round(lon * 1e7), alt_amsl,
+        ).pack(mav)  # fmt: skip
+        parser = mavlink2.MAVLink(None)
+        for _ in range(50):
+            s.sendto(frame, ("127.0.0.1", port))
+            try:
+                data = s.recv(65536)
+            except TimeoutError:
+                continue
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() == "COMMAND_ACK" and msg.command == 192:
+                    return int(msg.result)
+    return None
+
+
 async def _fly(system, fleet: mav_sim.EmulatedFleet, index: int) -> list[float]:
     cfg = fleet.config
     action = ActionAsync(system)
@@ -47,7 +80,11 @@ async def _fly(system, fleet: mav_sim.EmulatedFleet, index: int) -> list[float]:
         lambda p: p.relative_altitude_m > ALT_M - 0.5, telemetry.subscribe_position(), 20
     )
     lat, lon = mav_sim.offset_latlon(cfg.home_lat_deg, cfg.home_lon_deg, DISTANCE_M, 0.0)
-    await action.goto_location(lat, lon, cfg.home_alt_m + ALT_M, 0.0)
+    port = fleet.links[index].local_port
+    result = await asyncio.to_thread(
+        _goto_frame5, port, index + 1, lat, lon, cfg.home_alt_m + ALT_M
+    )
+    assert result == mavlink2.MAV_RESULT_ACCEPTED
     far = await _wait_for(
         lambda p: abs(p.latitude_deg - lat) < 2e-5 and abs(p.longitude_deg - lon) < 2e-5,
         telemetry.subscribe_position(),

@@ -8,6 +8,7 @@ import hashlib
 import math
 import random
 import socket
+from typing import Any
 
 import pytest
 
@@ -24,7 +25,9 @@ async def _in_thread(fn, *args):
 
 
 async def test_signing_unsigned_commands_get_no_ack(udp_ports, gcs_class) -> None:
-    cfg = mav_sim.EmulatorConfig(autopilot="ardupilot", port=udp_ports(1), signing_key=KEY)
+    cfg = mav_sim.EmulatorConfig(
+        autopilot="ardupilot", port=udp_ports(1), signing_key=KEY, boot_s=0.0
+    )
     async with mav_sim.EmulatedFleet(cfg) as fleet:
         url = fleet.endpoints[0].pymavlink_url
 
@@ -83,8 +86,8 @@ async def test_random_and_truncated_datagrams_do_not_stop_it(udp_ports, gcs_clas
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             for k in range(10_000):
                 s.sendto(_garbage(rng, valid), ("127.0.0.1", link.local_port))
-                if k % 100 == 99:
-                    await asyncio.sleep(0.002)
+                if k % 50 == 49:  # let the loop drain the socket: no kernel drops under load
+                    await asyncio.sleep(0.01)
         await asyncio.sleep(0.1)
         assert link.rx_bad > 1000
         assert all(not t.done() for t in fleet._tasks)
@@ -159,7 +162,7 @@ async def test_px4_takeoff_is_amsl_and_commands_are_idempotent(udp_ports, gcs_cl
 
 async def test_empty_battery_in_air_loses_the_vehicle(udp_ports, gcs_class) -> None:
     cfg = mav_sim.EmulatorConfig(
-        autopilot="ardupilot", port=udp_ports(1), speedup=100, soh=(1.0,), initial_soc_percent=1.0
+        autopilot="ardupilot", port=udp_ports(1), speedup=100, soh=(1.0,), initial_soc_percent=2.0
     )
     async with mav_sim.EmulatedFleet(cfg) as fleet:
 
@@ -170,8 +173,19 @@ async def test_empty_battery_in_air_loses_the_vehicle(udp_ports, gcs_class) -> N
                 assert gcs.command(1, 176, 1, 4) == ACCEPTED
                 assert gcs.command(1, 400, 1) == ACCEPTED
                 assert gcs.command(1, 22, 0, 0, 0, 0, 0, 0, 50.0) == ACCEPTED
-                text = gcs.wait("STATUSTEXT", lambda t: "lost" in t.text, sysid=1)
-                emergency = gcs.wait("HEARTBEAT", lambda h: h.system_status == 6, sysid=1)
+                # one wait for both (a message read while waiting for the other is gone)
+                seen: dict[str, bool] = {"text": False, "emergency": False}
+
+                def both(m: Any) -> bool:
+                    if m.get_type() == "STATUSTEXT" and "lost" in m.text:
+                        seen["text"] = True
+                    if m.get_type() == "HEARTBEAT" and m.system_status == 6:
+                        seen["emergency"] = True
+                    return seen["text"] and seen["emergency"]
+
+                gcs.wait(["STATUSTEXT", "HEARTBEAT"], both, sysid=1)
+                text = True if seen["text"] else None
+                emergency = True if seen["emergency"] else None
                 gcs.wait("HEARTBEAT", lambda h: False, timeout=2.5)  # let it crash
                 after = gcs.command(1, 400, 1, timeout=0.5)
                 silent = gcs.wait(["HEARTBEAT", "GLOBAL_POSITION_INT"], sysid=1, timeout=1.0)
@@ -187,24 +201,28 @@ async def test_empty_battery_in_air_loses_the_vehicle(udp_ports, gcs_class) -> N
 
 
 async def test_gcs_heartbeat_loss_triggers_rtl(udp_ports, gcs_class) -> None:
+    """ArduPilot: FS_GCS_ENABLE, heartbeats from MAV_GCS_SYSID only, timeout in sim s."""
     cfg = mav_sim.EmulatorConfig(
-        autopilot="ardupilot", port=udp_ports(1), speedup=20, gcs_failsafe_timeout_s=0.5
+        autopilot="ardupilot", port=udp_ports(1), speedup=20, gcs_failsafe_timeout_s=5.0, boot_s=0
     )
     async with mav_sim.EmulatedFleet(cfg) as fleet:
 
         def script():
-            gcs = gcs_class(fleet.endpoints[0].pymavlink_url)
+            gcs = gcs_class(fleet.endpoints[0].pymavlink_url)  # sysid 250: not MAV_GCS_SYSID
             try:
                 assert gcs.wait("HEARTBEAT", sysid=1) is not None
+                assert gcs.set_param(1, "MAV_GCS_SYSID", 250).param_value == 250
                 gcs.m.mav.heartbeat_send(6, 8, 0, 0, 4)  # the GCS is there, once
                 assert gcs.command(1, 176, 1, 4) == ACCEPTED
                 assert gcs.command(1, 400, 1) == ACCEPTED
                 assert gcs.command(1, 22, 0, 0, 0, 0, 0, 0, 10.0) == ACCEPTED
-                text = gcs.wait("STATUSTEXT", lambda t: "failsafe" in t.text, sysid=1)
+                text = gcs.wait("STATUSTEXT", lambda t: t.text == "GCS Failsafe", sysid=1)
                 rtl = gcs.wait("HEARTBEAT", lambda h: h.custom_mode == 6, sysid=1)
-                return text is not None, rtl is not None
+                gcs.m.mav.heartbeat_send(6, 8, 0, 0, 4)
+                cleared = gcs.wait("STATUSTEXT", lambda t: "Cleared" in t.text, sysid=1)
+                return text is not None, rtl is not None, cleared is not None
             finally:
                 gcs.close()
 
-        assert await _in_thread(script) == (True, True)
+        assert await _in_thread(script) == (True, True, True)
         assert fleet.state(0).mode == "RTL"

@@ -1,0 +1,375 @@
+"""``fleet run``: the controller in the loop with MAVLink vehicles (emulated by default)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import sys
+import time
+from typing import IO, Any
+
+from fleet_controller.cli.formatting import DefaultsFormatter
+from fleet_controller.cli.linkopts import (
+    add_signing_arguments,
+    check_backend_tlog,
+    home_arg,
+    signing_from_args,
+)
+from fleet_controller.cli.sim import add_config_arguments, config_from_args, format_summary
+from fleet_controller.runtime.live import LIVE_DEFAULT_XI, LiveConfig, LiveRun, run_live
+
+__all__ = ["EXIT_AIRBORNE", "EXIT_STOPPED", "Progress", "print_result", "register"]
+
+#: Exit status when a vehicle was still in the air at the end (it could not be brought home)
+EXIT_AIRBORNE = 3
+#: Exit status after Ctrl-C (or SIGTERM): the run stopped early, its summary is printed
+EXIT_STOPPED = 130
+
+_EPILOG = f"""\
+exit status:
+  0    the run reached its horizon and every vehicle is on the ground
+  2    bad configuration (the message names the value)
+  {EXIT_AIRBORNE}    a vehicle was still in the air at the end (named in the summary)
+  {EXIT_STOPPED}  stopped early by Ctrl-C / SIGTERM (vehicles brought home first)
+
+progress goes to stderr: one line updated in place on a terminal (with an ETA), plain
+lines every {10:g} s otherwise (a log, a pipe). --json keeps stdout for the record.
+"""
+
+
+def _live_config(args: argparse.Namespace) -> LiveConfig:
+    extra: dict[str, Any] = {}
+    if args.xi is None:
+        extra["xi"] = LIVE_DEFAULT_XI
+    sim = config_from_args(args, **extra)
+    key, state_path = signing_from_args(args, state_dir=args.state_dir)
+    if args.connect:
+        check_backend_tlog(args.vehicle_backend, args.tlog)
+    return LiveConfig(
+        sim=sim,
+        hours=args.hours,
+        speedup=args.speedup if args.speedup is not None else (1.0 if args.connect else 200.0),
+        autopilot=args.autopilot,
+        home=args.home,
+        tlog=args.tlog,
+        base_port=args.base_port,
+        connect=tuple(args.connect or ()),
+        cruise_alt_m=args.cruise_alt,
+        bid_window_s=args.bid_window,
+        state_dir=args.state_dir,
+        orders_file=args.orders_file,
+        store_path=args.store,
+        signing_key=key,
+        signing_state_path=state_path,
+        vehicle_backend=args.vehicle_backend,
+    )
+
+
+def _duration(s: float) -> str:
+    s = max(0, round(s))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s // 60 % 60:02d} min"
+
+
+class Progress:
+    """The progress of a run on stderr: in place with an ETA on a terminal, else lines.
+
+    On a terminal one line is redrawn every ``tty_period_s`` (carriage return); anywhere
+    else (a pipe, a log file) a plain newline-terminated line is printed every
+    ``plain_period_s`` wall seconds, so a log never holds one huge line.
+    """
+
+    def __init__(
+        self,
+        stream: IO[str],
+        horizon_s: float,
+        *,
+        tty: bool | None = None,
+        tty_period_s: float = 1.0,
+        plain_period_s: float = 10.0,
+        time_fn: Any = time.monotonic,
+    ) -> None:
+        self.stream = stream
+        self.horizon_s = horizon_s
+        self.tty = stream.isatty() if tty is None else tty
+        self.period_s = tty_period_s if self.tty else plain_period_s
+        self.time_fn = time_fn
+        self._first: tuple[float, float] | None = None
+        self._drawn = False
+
+    def eta_s(self, sim_s: float, wall_s: float | None = None) -> float | None:
+        """Wall seconds to the horizon at the rate measured since the first line."""
+        wall = self.time_fn() if wall_s is None else wall_s
+        if self._first is None:
+            self._first = (wall, sim_s)
+            return None
+        w0, s0 = self._first
+        if wall - w0 < 0.5 or sim_s <= s0:
+            return None
+        rate = (sim_s - s0) / (wall - w0)
+        return max(self.horizon_s - sim_s, 0.0) / rate
+
+    def line(self, run: LiveRun, *, wall_s: float | None = None) -> str:
+        """The progress line of ``run`` now."""
+        from fleet_controller.ui.dashboard import fleet_counters
+
+        now = min(run.sim_time_s(), self.horizon_s)
+        c = fleet_counters(run)
+        eta = self.eta_s(now, wall_s)
+        pct = 100.0 * now / self.horizon_s if self.horizon_s > 0 else 100.0
+        text = (
+            f"sim {now / 3600:6.2f} h / {self.horizon_s / 3600:g} h {pct:3.0f} %  "
+            f"orders {c['orders']:4d}  delivered {c['delivered']:4d}  queued {c['queued']:3d}  "
+            f"in air {c['in_air']:2d}  aborted {c['aborted']:4d}  lost {c['lost']}"
+        )
+        if eta is not None:
+            text += f"  ETA {_duration(eta)}"
+        return text
+
+    def show(self, run: LiveRun) -> None:
+        """Draw (terminal) or print (elsewhere) the line now."""
+        text = self.line(run)
+        if self.tty:
+            self.stream.write("\r" + text + "\x1b[K")
+            self._drawn = True
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def end(self, run: LiveRun | None) -> None:
+        """The last state; on a terminal, end the redrawn line."""
+        if run is not None and run.fc is not None:
+            self.show(run)
+        if self.tty and self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    holder: dict[str, LiveRun] = {}
+    progress = Progress(sys.stderr, cfg.horizon_s)
+
+    recorder = None
+    if args.record:
+        from fleet_controller.ui.recorder import RunRecorder
+
+        recorder = RunRecorder(args.record)
+    geojson = None
+    if args.geojson:
+        from fleet_controller.ui.geojson import GeoJsonExport
+
+        geojson = GeoJsonExport(args.geojson)
+    source = view = None
+    if args.web is not None:
+        from fleet_controller.ui.web import LiveSource, WebView, parse_address
+
+        host, port = parse_address(args.web)
+        source = LiveSource(title=f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}")
+        view = await WebView(source, host=host, port=port, tiles=args.web_tiles).__aenter__()
+        print(f"fleet run: web view at {view.url}", file=sys.stderr, flush=True)
+
+    def started(run: LiveRun) -> None:
+        holder["run"] = run
+        if source is not None:
+            source.attach(run)
+        if recorder is not None:
+            recorder.attach(run)
+        if geojson is not None:
+            geojson.attach(run)
+
+    async def show() -> None:
+        while "run" not in holder:
+            await asyncio.sleep(0.1)
+        run = holder["run"]
+        if args.dashboard:
+            from fleet_controller.ui.dashboard import live_dashboard
+
+            await live_dashboard(run)
+            return
+        while True:
+            if run.fc is not None:
+                progress.show(run)
+            await asyncio.sleep(progress.period_s)
+
+    task = asyncio.create_task(show(), name="fleet[run].progress")
+    metrics: dict[str, Any] | None = None
+    try:
+        metrics = await run_live(cfg, stop=stop, on_start=started)
+        return metrics
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        if not args.dashboard:
+            progress.end(holder.get("run"))
+        if source is not None:
+            await source.close()
+        if view is not None:
+            await view.finish()
+            await view.close()
+        if recorder is not None:
+            await recorder.close(metrics)
+        if geojson is not None:
+            await geojson.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``fleet run``."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    cfg = _live_config(args)
+    if args.web is None and args.web_tiles:
+        raise ValueError("--web-tiles needs --web")
+    if args.web is not None:
+        import importlib.util
+
+        if importlib.util.find_spec("aiohttp") is None:
+            raise ValueError(
+                "--web needs aiohttp, which is not installed (pip install 'ready-bid-go[web]')"
+            )
+        from fleet_controller.ui.web import parse_address, validate_tile_url
+
+        parse_address(args.web)
+        validate_tile_url(args.web_tiles)
+    return print_result(asyncio.run(_main(cfg, args)), as_json=args.json, airborne_exit=True)
+
+
+def _withdrawn_text(withdrawn: list[Any]) -> str:
+    parts = []
+    for t_s, uid, reason in withdrawn[:5]:
+        parts.append(f"UAV {uid} at {float(t_s) / 3600:.2f} h ({reason})")
+    more = f", and {len(withdrawn) - 5} more" if len(withdrawn) > 5 else ""
+    return "; ".join(parts) + more
+
+
+def print_result(metrics: dict[str, Any], *, as_json: bool, airborne_exit: bool = False) -> int:
+    """Print a run's metrics (JSON or the summary table); the exit status.
+
+    130 if stopped early; with ``airborne_exit``, :data:`EXIT_AIRBORNE` if a vehicle was
+    left in the air (this wins over 130: it needs someone's attention).
+    """
+    if as_json:
+        json.dump(metrics, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(format_summary(metrics))
+        extra = []
+        if "late_slots" in metrics:
+            extra.append(("late advertisement slots", str(metrics["late_slots"])))
+        if "rejected_orders" in metrics:
+            extra.append(("rejected orders", str(metrics["rejected_orders"])))
+        if "withdrawn" in metrics:
+            w = metrics["withdrawn"] or []
+            uavs = sorted({int(x[1]) for x in w})
+            extra.append(("withdrawn UAVs", str(len(uavs))))
+        for name, value in extra:
+            print(f"  {name:<28}{value:>10}")
+        if metrics.get("withdrawn"):
+            print(f"    withdrawn: {_withdrawn_text(metrics['withdrawn'])}")
+        if metrics.get("stopped_early"):
+            print("  stopped early (interrupted)")
+        if metrics.get("airborne_at_end"):
+            print(f"  STILL IN THE AIR: UAVs {metrics['airborne_at_end']}")
+        if metrics.get("missing"):
+            print(f"  MISSING (silent past their mission's deadline): UAVs {metrics['missing']}")
+    sys.stdout.flush()
+    if airborne_exit and metrics.get("airborne_at_end"):
+        return EXIT_AIRBORNE
+    return EXIT_STOPPED if metrics.get("stopped_early") else 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add ``fleet run``."""
+    p = sub.add_parser(
+        "run",
+        help="run the FC and the bidding agents against MAVLink vehicles (emulated by default)",
+        description="Start a fulfilment centre and one bidding agent per UAV; the agents fly "
+        "their vehicles over MAVLink: the embedded emulator by default, or existing vehicles "
+        "(SITL, hardware) with --connect. Experiment options left out take their values "
+        "from the preset (Table 1 of the paper), except --xi (0.55 in fleet run).",
+        epilog=_EPILOG,
+        formatter_class=DefaultsFormatter,
+    )
+    add_config_arguments(p, horizon=False)
+    p.set_defaults(xi=None)
+    r = p.add_argument_group("run")
+    r.add_argument("--vehicles", dest="uavs", type=int, metavar="N", help="fleet size")
+    r.add_argument("--hours", type=float, default=24.0, help="sim hours to run")
+    r.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        help="sim time / wall time (default: 200, or 1 with --connect: real autopilots and "
+        "SITL run at their own rate, which the run checks)",
+    )
+    r.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="emulator")
+    r.add_argument(
+        "--home",
+        type=home_arg,
+        metavar="LAT,LON[,ALT]",
+        help="the FC, home of the emulated vehicles (default CMAC, ArduPilot SITL's); with "
+        "--connect the vehicles' own home is the FC",
+    )
+    r.add_argument(
+        "--tlog",
+        metavar="FILE",
+        help="record MAVLink traffic (.tlog): the emulator's, or with --connect the "
+        "controller's own, both directions",
+    )
+    r.add_argument(
+        "--base-port", type=int, help="emulator: vehicle i sends to this + i (default: free)"
+    )
+    r.add_argument(
+        "--connect", nargs="+", metavar="URL", help="fly existing vehicles (one URL each)"
+    )
+    r.add_argument("--cruise-alt", type=float, default=10.0, metavar="M", help="metres")
+    r.add_argument(
+        "--bid-window", type=float, default=0.5, metavar="S", help="wall seconds per auction"
+    )
+    r.add_argument("--state-dir", metavar="DIR", help="save/resume each agent's policy here")
+    r.add_argument("--orders-file", metavar="FILE", help="JSON lines of extra orders (tailed)")
+    r.add_argument("--store", metavar="FILE.sqlite", help="keep the FC's orders in SQLite")
+    add_signing_arguments(r)
+    r.add_argument(
+        "--vehicle-backend",
+        choices=["mavlink", "mavsdk"],
+        default="mavlink",
+        help="Vehicle implementation: pymavlink codec (default) or MAVSDK 4.x (no signing)",
+    )
+    r.add_argument("--json", action="store_true", help="print one JSON object (as fleet sim)")
+    r.add_argument("--dashboard", action="store_true", help="live terminal view")
+    o = p.add_argument_group("seeing it (docs/web.md)")
+    o.add_argument(
+        "--web",
+        nargs="?",
+        const="",
+        metavar="HOST:PORT",
+        help="serve a live map of the fleet (default 127.0.0.1 and a free port, printed on stderr)",
+    )
+    o.add_argument(
+        "--web-tiles",
+        metavar="URL",
+        help="XYZ tile URL template for the map, e.g. https://tile.example/{z}/{x}/{y}.png "
+        "(default: a plain metric grid, nothing loaded from the internet)",
+    )
+    o.add_argument(
+        "--record",
+        metavar="FILE.jsonl",
+        help="write every UAV's events and SoC over time (fleet report FILE.jsonl plots them)",
+    )
+    p.add_argument(
+        "--geojson",
+        metavar="FILE.geojson",
+        help="write the flown tracks, the FC and every order's customer as GeoJSON at the end",
+    )
+    p.set_defaults(func=run)

@@ -1,0 +1,41 @@
+"""Bids evaluation (Sec. 3.2.2): who wins a task among the bids placed for it.
+
+Every UAV can run this locally on the bids it heard (the paper's decentralised form); the
+runtime lets the FC run it and announce the award, so a lost bid message cannot make two
+UAVs take the same order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from enum import StrEnum
+
+from fleet_controller.core.messages import Bid, BidKind
+
+__all__ = ["WinnerRule", "select_winner"]
+
+
+class WinnerRule(StrEnum):
+    """How the winner is chosen among immediate bids. Ties go to the highest UAV id."""
+
+    LEAST_CONFIDENT = "least-confident"  #: lowest f(x)/||w|| wins (the paper's best)
+    MOST_CONFIDENT = "most-confident"  #: highest f(x)/||w|| wins
+    HIGHEST = "highest"  #: highest value wins (random bids, threshold SoC bids)
+
+
+def select_winner(bids: Sequence[Bid], rule: WinnerRule) -> Bid | None:
+    """The winning bid, or ``None`` when nobody bid.
+
+    Immediate bids are ranked by ``rule``. Reservation bids (Sec. 5.4) count only when
+    there is no immediate bid; then the shortest forecast wait wins. Ties go to the highest
+    UAV id in every case.
+    """
+    now = [b for b in bids if b.kind is BidKind.NOW]
+    if now:
+        if rule is WinnerRule.LEAST_CONFIDENT:
+            return min(now, key=lambda b: (b.value, -b.uav_id))
+        return max(now, key=lambda b: (b.value, b.uav_id))
+    reservations = [b for b in bids if b.kind is BidKind.RESERVATION]
+    if reservations:
+        return min(reservations, key=lambda b: (b.value, -b.uav_id))
+    return None

@@ -1,0 +1,159 @@
+"""The Vehicle seam: what a bidding agent needs from the aircraft it commands.
+
+Implementations:
+
+- :class:`fleet_controller.transports.mavlink.MavlinkVehicle`: MAVLink over pymavlink's codec, for
+  ``mav_sim``, PX4/ArduPilot SITL and real autopilots (autopilot profile picked from
+  HEARTBEAT.autopilot);
+- :class:`fleet_controller.testing.FakeVehicle`: in-memory physics from :mod:`energy`, for
+  unit tests of the runtime.
+
+Every command returns once the vehicle accepted it (COMMAND_ACK) and raises
+:class:`~fleet_controller.LinkTimeout` or :class:`~fleet_controller.CommandRejected`
+otherwise. Telemetry samples carry the vehicle's own time (``time_s``, sim seconds for an
+emulator), so an agent can predict when a threshold will be crossed between samples.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Protocol
+
+__all__ = [
+    "BatterySample",
+    "LandedState",
+    "PositionSample",
+    "Vehicle",
+    "VehicleStatus",
+]
+
+
+class LandedState(StrEnum):
+    """EXTENDED_SYS_STATE.landed_state, by name."""
+
+    UNKNOWN = "unknown"
+    ON_GROUND = "on_ground"
+    IN_AIR = "in_air"
+    TAKEOFF = "takeoff"
+    LANDING = "landing"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BatterySample:
+    """One battery reading: what the UAV can measure (never its SoH)."""
+
+    soc_percent: float
+    time_s: float
+    voltage_v: float = float("nan")
+    current_a: float = float("nan")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PositionSample:
+    """One position reading (GLOBAL_POSITION_INT)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    relative_alt_m: float
+    time_s: float
+    ground_speed_m_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VehicleStatus:
+    """HEARTBEAT and EXTENDED_SYS_STATE: armed, mode, landed state, link health."""
+
+    armed: bool
+    mode: str
+    landed: LandedState
+    connected: bool
+    #: MAV_STATE_EMERGENCY: the vehicle lost control and is going down
+    emergency: bool = False
+    #: MAV_STATE_CRITICAL: a failsafe is active (ArduPilot: a battery failsafe, until the
+    #: battery is reset); the vehicle still navigates
+    failsafe: bool = False
+
+
+class Vehicle(Protocol):
+    """An aircraft the agent commands (an async context manager)."""
+
+    uav_id: int
+    #: "px4" or "ardupilot"
+    autopilot: str
+
+    async def __aenter__(self) -> Vehicle: ...  # pragma: no cover - protocol
+
+    async def __aexit__(self, *exc: object) -> None: ...  # pragma: no cover - protocol
+
+    async def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """Heartbeat, home position, position estimate and armable; else LinkTimeout."""
+        ...  # pragma: no cover - protocol
+
+    @property
+    def home(self) -> tuple[float, float, float]:
+        """``(lat_deg, lon_deg, alt_amsl_m)`` of home (the FC)."""
+        ...  # pragma: no cover - protocol
+
+    @property
+    def battery(self) -> BatterySample | None:
+        """The latest battery sample."""
+        ...  # pragma: no cover - protocol
+
+    @property
+    def position(self) -> PositionSample | None:
+        """The latest position sample."""
+        ...  # pragma: no cover - protocol
+
+    @property
+    def status(self) -> VehicleStatus:
+        """The latest status."""
+        ...  # pragma: no cover - protocol
+
+    @property
+    def rejected_samples(self) -> Mapping[str, int]:
+        """Telemetry samples ignored as implausible, by reason (e.g. ``time_jump``,
+        ``time_backwards``, ``soc_rise_in_air``, ``bad_value``); empty if none."""
+        ...  # pragma: no cover - protocol
+
+    def battery_samples(self) -> AsyncIterator[BatterySample]:
+        """Every new battery sample, as it arrives (ends when the link closes)."""
+        ...  # pragma: no cover - protocol
+
+    def position_samples(self) -> AsyncIterator[PositionSample]:
+        """Every new position sample."""
+        ...  # pragma: no cover - protocol
+
+    async def load_payload(self, mass_kg: float) -> None:
+        """The parcel is loaded (a simulation act: ``SIM_PAYLOAD_KG`` on emulators/SITL)."""
+        ...  # pragma: no cover - protocol
+
+    async def arm(self) -> None:
+        """Arm the motors (switching to the guided/offboard-like mode first if needed)."""
+        ...  # pragma: no cover - protocol
+
+    async def takeoff(self, relative_alt_m: float) -> None:
+        """Take off to ``relative_alt_m`` above home."""
+        ...  # pragma: no cover - protocol
+
+    async def goto(self, lat_deg: float, lon_deg: float, relative_alt_m: float) -> None:
+        """Fly straight to the point and hold there."""
+        ...  # pragma: no cover - protocol
+
+    async def release_payload(self) -> None:
+        """Open the gripper (MAV_CMD_DO_GRIPPER)."""
+        ...  # pragma: no cover - protocol
+
+    async def return_to_launch(self) -> None:
+        """Fly home and land (RTL)."""
+        ...  # pragma: no cover - protocol
+
+    async def land(self) -> None:
+        """Land where it is."""
+        ...  # pragma: no cover - protocol
+
+    async def set_telemetry_rate(self, kind: str, rate_hz: float) -> None:
+        """Ask for ``kind`` ("battery" or "position") at ``rate_hz`` (wall clock)."""
+        ...  # pragma: no cover - protocol

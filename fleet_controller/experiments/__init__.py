@@ -1,0 +1,1 @@
+"""Experiments: sweeps over grids of trials, the paper's figures and report."""

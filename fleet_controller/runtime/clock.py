@@ -1,0 +1,185 @@
+"""The Clock seam: sim time in seconds since the start of the operation period.
+
+Implementations (each passes :func:`fleet_controller.testing.check_clock`):
+
+- :class:`ScaledClock`: sim time runs ``speedup`` times faster than a wall clock
+  (``time.monotonic`` in one process, ``time.time`` for clocks shared across processes).
+  ``fleet run`` gives the same instance to the controller and the embedded emulator, so
+  vehicles and controller agree on "now".
+- :class:`VirtualClock`: for tests, like trio's ``MockClock`` with autojump: an event loop
+  whose time is virtual and jumps straight to the next timer whenever every task is
+  waiting, so an hour of sim time with in-memory vehicles and bus runs in milliseconds,
+  deterministically. Every asyncio timer (``asyncio.sleep``, ``wait_for``, ``timeout``) in
+  that loop runs on the virtual time too. With real sockets, give it an
+  ``autojump_threshold_s`` so that datagrams in flight are waited for before jumping.
+
+What the runtime needs from a clock is :class:`Clock`: ``now()``, ``sleep_until(t)`` and
+``speedup`` (sim seconds per wall second, to turn wall-clock budgets such as a bid window
+into sim time and back).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import selectors
+import time
+from collections.abc import Callable, Coroutine
+from typing import Any, Protocol, TypeVar
+
+__all__ = ["Clock", "ScaledClock", "VirtualClock"]
+
+T = TypeVar("T")
+
+
+class Clock(Protocol):
+    """What the runtime needs from time."""
+
+    #: Sim seconds per wall second (> 0).
+    speedup: float
+
+    def now(self) -> float:  # pragma: no cover - protocol
+        """Sim seconds since the start of the operation period."""
+        ...
+
+    async def sleep_until(self, t_s: float) -> None:  # pragma: no cover - protocol
+        """Return once ``now() >= t_s``."""
+        ...
+
+
+def _check_speedup(speedup: object) -> float:
+    if isinstance(speedup, bool) or not isinstance(speedup, int | float):
+        raise ValueError(f"speedup must be a finite number > 0, got {speedup!r}")
+    if not (math.isfinite(speedup) and speedup > 0):
+        raise ValueError(f"speedup must be a finite number > 0, got {speedup!r}")
+    return float(speedup)
+
+
+class ScaledClock:
+    """Sim time = ``speedup`` x (wall time since ``origin``) + ``offset_s``.
+
+    Parameters
+    ----------
+    speedup : float
+        Sim seconds per wall second (> 0).
+    origin : float, optional
+        Reading of ``time_fn`` at sim time ``offset_s``; default: now.
+    offset_s : float, default 0
+        Sim time at ``origin`` (e.g. where a restarted FC resumes).
+    time_fn : callable, default ``time.monotonic``
+        The wall clock; ``time.time`` for clocks shared across processes.
+    """
+
+    def __init__(
+        self,
+        speedup: float = 1.0,
+        *,
+        origin: float | None = None,
+        offset_s: float = 0.0,
+        time_fn: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.speedup = _check_speedup(speedup)
+        self.time_fn = time_fn
+        self.origin = time_fn() if origin is None else float(origin)
+        self.offset_s = float(offset_s)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(speedup={self.speedup:g}, now={self.now():.1f})"
+
+    def now(self) -> float:
+        """Sim seconds."""
+        return (self.time_fn() - self.origin) * self.speedup + self.offset_s
+
+    def wall_delay(self, t_s: float) -> float:
+        """Wall seconds until sim time ``t_s`` (0 if passed)."""
+        return max(0.0, (t_s - self.now()) / self.speedup)
+
+    def shift(self, delta_s: float) -> None:
+        """Move sim time by ``delta_s`` (align with another process's clock)."""
+        self.offset_s += float(delta_s)
+
+    async def sleep_until(self, t_s: float) -> None:
+        """Sleep until sim time ``t_s``."""
+        while True:
+            delay = self.wall_delay(t_s)
+            if delay <= 0.0:
+                return
+            await asyncio.sleep(delay)
+
+
+class _AutojumpSelector(selectors.DefaultSelector):
+    """A selector that turns an idle wait into a jump of the virtual loop time."""
+
+    def __init__(self, clock: VirtualClock) -> None:
+        super().__init__()
+        self._clock = clock
+
+    def select(self, timeout: float | None = None) -> list[tuple[Any, int]]:
+        threshold = self._clock.autojump_threshold_s
+        if timeout is not None and timeout <= 0:
+            return super().select(0)
+        # Wait for real I/O for at most the threshold (0: just poll), then jump.
+        real = threshold if timeout is None else min(timeout, threshold)
+        events = super().select(real)
+        if events:
+            return events
+        if timeout is None:
+            if threshold > 0:
+                return events  # nothing scheduled: keep waiting for I/O, threshold by threshold
+            return super().select(None)  # nothing will ever happen in virtual time
+        self._clock.advance(timeout)
+        return events
+
+
+class VirtualClock(ScaledClock):
+    """Sim time on a virtual event-loop clock that jumps over idle waits (tests).
+
+    Run a coroutine with :meth:`run` (or create the loop with :meth:`new_event_loop`). The
+    loop's ``time()`` is virtual: it starts at 0 and only moves when every task is waiting
+    for a timer, then straight to the earliest one, so the outcome does not depend on the
+    machine's speed. ``speedup`` maps virtual wall seconds to sim seconds as for
+    :class:`ScaledClock`.
+
+    Parameters
+    ----------
+    speedup : float, default 1
+        Sim seconds per (virtual) wall second.
+    autojump_threshold_s : float, default 0
+        Real seconds to wait for I/O before jumping (0 for purely in-memory tests; e.g.
+        0.05 when real sockets are in play).
+    """
+
+    def __init__(self, speedup: float = 1.0, *, autojump_threshold_s: float = 0.0) -> None:
+        if not (math.isfinite(autojump_threshold_s) and autojump_threshold_s >= 0):
+            raise ValueError(
+                f"autojump_threshold_s must be a finite number >= 0, got {autojump_threshold_s!r}"
+            )
+        self.autojump_threshold_s = float(autojump_threshold_s)
+        self._virtual_s = 0.0
+        self.jumps = 0
+        super().__init__(speedup, origin=0.0, time_fn=self._loop_time)
+
+    def _loop_time(self) -> float:
+        return self._virtual_s
+
+    def advance(self, wall_s: float) -> None:
+        """Move the virtual wall clock forward by ``wall_s`` seconds (>= 0)."""
+        if not (math.isfinite(wall_s) and wall_s >= 0):
+            raise ValueError(f"advance wants a finite number of seconds >= 0, got {wall_s!r}")
+        self._virtual_s += wall_s
+        self.jumps += 1
+
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        """An event loop whose ``time()`` is this clock's virtual wall time."""
+        clock = self
+
+        class _VirtualLoop(asyncio.SelectorEventLoop):
+            def time(self) -> float:
+                return clock._virtual_s
+
+        return _VirtualLoop(_AutojumpSelector(self))
+
+    def run(self, coro: Coroutine[Any, Any, T]) -> T:
+        """Run ``coro`` to completion on a new virtual-time loop."""
+        with asyncio.Runner(loop_factory=self.new_event_loop) as runner:
+            return runner.run(coro)

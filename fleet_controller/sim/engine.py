@@ -1,0 +1,576 @@
+"""Fast event-driven simulator of the paper's experiments (Sec. 4-5).
+
+The simulator drives the sans-I/O core (:class:`~fleet_controller.core.fc.FulfilmentCentre`,
+:class:`~fleet_controller.core.agent.UavAgent` and the bidding policies) with exact event times:
+
+- order arrivals (drawn up front from the seed);
+- arrival at the destination, the abort instant ``SoC = xi * SoC_takeoff`` and the landing
+  back at the FC, all in closed form from :mod:`energy` at take-off;
+- advertisement slots, one every ``advert_period_s`` on a fixed grid of sim time. A slot
+  only matters if some UAV at the FC bids for the task advertised in it. Between two events
+  the queue is fixed and every UAV at the FC is charging along a known curve, so each
+  policy's SoC window (:meth:`~fleet_controller.core.policy.LinearSvmPolicy.soc_window`), mapped
+  through the inverse charge curve, says exactly when each UAV starts (or stops) bidding
+  for each order. The simulator jumps straight to the first slot where somebody bids and
+  moves the round-robin cursor over the skipped slots in O(1).
+
+``Simulation(config, skip_idle=False)`` is the plain reference: it visits every slot and
+asks every UAV at the FC, as a 2-s tick loop would. Both modes produce identical event
+logs (a test checks this), and candidate slots found by the fast path are always confirmed
+by asking the agents themselves, so the shortcut can only skip slots where nobody bids.
+"""
+
+from __future__ import annotations
+
+import bisect
+import heapq
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+import energy
+from fleet_controller.core.agent import UavAgent
+from fleet_controller.core.config import WEEK_S, SimConfig
+from fleet_controller.core.errors import ConfigError
+from fleet_controller.core.fc import FulfilmentCentre
+from fleet_controller.core.messages import Bid, BidKind
+from fleet_controller.core.metrics import n_weeks, summarize
+from fleet_controller.core.orders import Order
+from fleet_controller.core.policy import LinearSvmPolicy
+from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule, streams
+from fleet_controller.sim.artefacts import FleetPolicies
+
+__all__ = [
+    "SimResult",
+    "Simulation",
+    "build_agents",
+    "fleet_soh",
+    "order_schedule",
+    "run_trial",
+]
+
+# Event priorities at equal times: arrivals and flight events first, then reservation
+# checks (they happen "at the slot"), then end-of-week measurements.
+_P_FLIGHT = 0
+_P_PREPARE = 1
+_P_WEEK = 2
+
+#: Safety margin (in % SoC) that widens each bid window before it is mapped to time, so
+#: that rounding can only make the fast path try a slot early (and be corrected by the
+#: agents' own answer), never skip a slot where a UAV would bid.
+_SOC_EPS = 1e-9
+
+#: The largest SoC a battery that is not full can show.
+_BELOW_FULL = math.nextafter(100.0, 0.0)
+
+#: Bid windows are computed ahead for this many future orders.
+_CHUNK = 256
+
+
+@dataclass(slots=True)
+class SimResult:
+    """Outcome of one trial."""
+
+    metrics: dict[str, Any]
+    events: list[tuple[Any, ...]] = field(default_factory=list)
+    policies: list[dict[str, Any] | None] = field(default_factory=list)
+    auctions: int = 0
+
+    def fleet_policies(self) -> FleetPolicies:
+        """The learned policies and SoH of the fleet at the end, for a later run."""
+        c = self.metrics["config"]
+        return FleetPolicies(
+            soh=tuple(c["soh"]),
+            policies=tuple(self.policies),
+            meta={k: c[k] for k in ("strategy", "tau_min", "weeks", "seed", "preset")},
+        )
+
+
+class Simulation:
+    """One trial of the paper's experiment.
+
+    Parameters
+    ----------
+    config : SimConfig
+        The experiment; ``config.seed`` determines everything (orders, SoH, initial fits,
+        random bids, accuracy samples), each from its own stream.
+    skip_idle : bool, default True
+        Jump over advertisement slots where nobody bids (the fast path). ``False`` visits
+        every slot: the plain 2-s reference.
+    record_events : bool, default False
+        Keep a log of ``(time_s, event, uav_id, order_id, detail)`` tuples.
+    """
+
+    def __init__(
+        self, config: SimConfig, *, skip_idle: bool = True, record_events: bool = False
+    ) -> None:
+        self.cfg = config
+        self.skip_idle = skip_idle
+        self.record_events = record_events
+        self.events: list[tuple[Any, ...]] = []
+        self.strategy = config.parsed_strategy
+        p = config.energy
+        self.params = p
+        self._period = config.advert_period_s
+        self._tau_c = p.charge_time_constant_s
+        self._q = config.soc_resolution_percent
+        self._inv_q = round(1.0 / self._q) if 0 < self._q < 1 else 0
+
+        seeds = streams(config.seed)
+        sched = order_schedule(config)
+        self._arrival, self._dist, self._mass, self._bearing = sched
+        self._n_orders = n_orders = sched[0].size
+        self._orders = [
+            Order(
+                order_id=k,
+                arrival_s=float(sched[0][k]),
+                distance_m=float(sched[1][k]),
+                mass_kg=float(sched[2][k]),
+                bearing_deg=float(sched[3][k]),
+            )
+            for k in range(n_orders)
+        ]
+        n = config.uavs
+        start = FleetPolicies.load(config.policies) if config.policies else None
+        if start is not None and len(start.soh) != n:
+            raise ConfigError(
+                f"policy file {config.policies!r} has {len(start.soh)} UAVs, uavs={n}"
+            )
+        self.soh = np.asarray(start.soh, dtype=float) if start is not None else fleet_soh(config)
+        self._soh = [float(v) for v in self.soh]
+        self.agents = build_agents(config, self.soh, start=start)
+        self._acc_rng = np.random.default_rng(seeds[5])
+
+        self.fc = FulfilmentCentre(self.strategy.rule, advert_period_s=self._period)
+        # Physics of each UAV: charging from soc0 at t0 while at the FC; the pending flight
+        # event (time, kind) and what it leads to while flying.
+        self._soc0 = [100.0] * n
+        self._t0 = [0.0] * n
+        self._flight: list[tuple[Any, ...] | None] = [None] * n
+        self._heap: list[tuple[float, int, int, int]] = []
+        self._token = [0] * n
+        # Bid windows in time, per order and UAV (order-major so that the look-ahead
+        # gathers contiguous rows); only the rows of waiting UAVs (_wmask) are current.
+        self._ta = np.full((self._n_orders, n), np.inf)
+        self._tb = np.full((self._n_orders, n), -np.inf)
+        self._win_end = [0] * n  # windows of UAV i are valid for order ids < _win_end[i]
+        self._wait: list[int] = list(range(n))  # UAVs in WAIT, by id
+        self._wmask = np.ones(n, dtype=bool)  # the same as a mask
+        self._offsets = np.arange(self._n_orders + 1) * self._period
+        self._next_tick = 0
+        self._next_order = 0
+        self.delivery_times_s: list[float] = []
+        self.aborted = 0
+        self.lost = 0
+        self.auctions = 0
+        self.accuracy: list[float] = []
+
+    # -- set-up ------------------------------------------------------------------------------
+
+    # -- observations ------------------------------------------------------------------------
+
+    def _observe(self, soc: float) -> float:
+        """The SoC the UAV measures (rounded to the configured resolution)."""
+        q = self._q
+        if q <= 0:
+            return soc
+        if self._inv_q:
+            return math.floor(soc * self._inv_q + 0.5) / self._inv_q
+        return math.floor(soc / q + 0.5) * q
+
+    def _soc_at_fc(self, i: int, t: float) -> float:
+        """True SoC of UAV ``i`` charging at the FC at time ``t``.
+
+        The charge curve only approaches 100 %: a battery that is not full never reads
+        100.0 (in floats it would, some 300 h after landing, as an artefact).
+        """
+        head = 100.0 - self._soc0[i]
+        soc = 100.0 - head * math.exp(-(t - self._t0[i]) / self._tau_c)
+        return _BELOW_FULL if head > 0.0 and soc >= 100.0 else soc
+
+    def _log(self, *row: Any) -> None:
+        if self.record_events:
+            self.events.append(row)
+
+    # -- bid windows ---------------------------------------------------------------------
+
+    def _obs_window_to_true(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Measured-SoC window -> true-SoC window (undoing the rounding, if any)."""
+        q = self._q
+        if q > 0:
+            with np.errstate(invalid="ignore"):
+                lo = (np.ceil(lo / q - 1e-9) - 0.5) * q
+                hi = (np.floor(hi / q + 1e-9) + 0.5) * q
+        return lo, hi
+
+    def _soc_window_to_time(
+        self, i: int, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Times at which UAV ``i``, charging from now on, is inside ``[lo, hi]`` (true SoC).
+
+        The window is widened by ``_SOC_EPS`` first, so rounding can only make a slot a
+        candidate early; a lower bound of 100 % or more is never reached unless full.
+        """
+        s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
+        head = 100.0 - s0
+        lo_w, hi_w = lo - _SOC_EPS, hi + _SOC_EPS
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta = t0 + tau * np.log(head / (100.0 - lo_w))
+            tb = t0 + tau * np.log(head / (100.0 - hi_w))
+        ta = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
+        tb = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, tb))
+        return ta, tb
+
+    def _policy_window(self, agent: UavAgent, d: np.ndarray, m: np.ndarray, *, any_bid: bool):
+        lo, hi = agent.policy.soc_window(d, m)
+        if any_bid and agent.reservations:
+            # A reservation bid is placed whenever the SoC the policy needs is reachable.
+            lo = np.where(lo < 100.0, -np.inf, lo)
+        return self._obs_window_to_true(lo, hi)
+
+    def _windows_for(self, i: int, ids: np.ndarray) -> None:
+        lo, hi = self._policy_window(self.agents[i], self._dist[ids], self._mass[ids], any_bid=True)
+        self._ta[ids, i], self._tb[ids, i] = self._soc_window_to_time(i, lo, hi)
+
+    def _refresh_windows(self, i: int) -> None:
+        """Bid windows of UAV ``i`` (just landed or started) for every order it may see.
+
+        That is every unfinished order (queued, or in flight and maybe re-queued later) and
+        the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
+        """
+        end = min(self._n_orders, self._next_order + _CHUNK)
+        known = self.fc.queue.ids()
+        known += [a.attempt.order_id for a in self.agents if a.attempt is not None]
+        known += range(self._next_order, end)
+        self._windows_for(i, np.fromiter(known, dtype=np.intp, count=len(known)))
+        self._win_end[i] = end
+
+    def _on_arrival(self, k: int) -> None:
+        for i in self._wait:
+            if self._win_end[i] <= k:
+                end = min(self._n_orders, k + _CHUNK)
+                self._windows_for(i, np.arange(self._win_end[i], end))
+                self._win_end[i] = end
+
+    # -- event queue ---------------------------------------------------------------------
+
+    def _schedule(self, i: int, t: float, kind: str, *data: Any, prio: int = _P_FLIGHT) -> None:
+        self._token[i] += 1
+        self._flight[i] = (kind, *data)
+        heapq.heappush(self._heap, (t, prio, i, self._token[i]))
+
+    def _peek_uav_event(self) -> tuple[float, int, int]:
+        heap = self._heap
+        while heap:
+            t, prio, i, tok = heap[0]
+            if tok == self._token[i]:
+                return t, prio, i
+            heapq.heappop(heap)
+        return math.inf, 0, -1
+
+    # -- the slot search (the fast path) -------------------------------------------------
+
+    def _set_waiting(self, i: int, waiting: bool) -> None:
+        if waiting:
+            bisect.insort(self._wait, i)
+        else:
+            self._wait.remove(i)
+        self._wmask[i] = waiting
+
+    def _next_bid_slot(self, t_event: float) -> int | None:
+        """First slot before ``t_event`` where somebody may bid; skips the others.
+
+        Returns the slot index with the FC cursor moved to it, or ``None`` after moving the
+        cursor over every slot before ``t_event``.
+        """
+        period = self._period
+        k0 = self._next_tick
+        k_end = math.ceil(t_event / period) if math.isfinite(t_event) else k0
+        m = k_end - k0
+        if m <= 0:
+            return None
+        waiting = self._wait
+        n = len(self.fc.queue)
+        if not waiting or n == 0:  # rule (i) or nothing to advertise: the cursor stays
+            self._next_tick = k_end
+            return None
+        if not self.skip_idle:
+            return k0
+        seg_len = min(n, m)
+        seg = np.fromiter(self.fc.queue.upcoming(seg_len), dtype=np.intp, count=seg_len)
+        ta = self._ta[seg]
+        tb = self._tb[seg]
+        times = (k0 * period + self._offsets[:seg_len])[:, None]
+        hits = ((ta <= times) & (times <= tb) & self._wmask).any(axis=1)
+        j = int(hits.argmax())
+        if hits[j]:
+            self.fc.skip(j)
+            self._next_tick = k0 + j
+            return k0 + j
+        if m > n:  # whole cycles of the queue remain before the event
+            r = np.arange(n)[:, None]
+            t_k0 = k0 * period
+            with np.errstate(invalid="ignore"):
+                earliest = np.maximum(np.ceil((ta - t_k0) / period), n)
+                delta = r + n * np.ceil((earliest - r) / n)
+                ok = np.isfinite(delta) & (t_k0 + delta * period <= tb) & self._wmask
+            if ok.any():
+                dmin = int(delta[ok].min())
+                if dmin < m:
+                    self.fc.skip(dmin)
+                    self._next_tick = k0 + dmin
+                    return k0 + dmin
+        self.fc.skip(m)
+        self._next_tick = k_end
+        return None
+
+    # -- auctions and flights --------------------------------------------------------------
+
+    def _auction(self, k: int) -> None:
+        t = k * self._period
+        self._next_tick = k + 1
+        waiting = self._wait
+        task = self.fc.announce(t, len(waiting))
+        if task is None:
+            return
+        if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
+            ta, tb = self._ta[task.order_id], self._tb[task.order_id]
+            waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
+        bids: list[Bid] = []
+        socs: dict[int, float] = {}
+        for i in waiting:
+            soc = self._observe(self._soc_at_fc(i, t))
+            socs[i] = soc
+            bid = self.agents[i].consider(task, soc)
+            if bid is not None:
+                bids.append(bid)
+        award = self.fc.resolve(task, bids)
+        if award is None:
+            return
+        self.auctions += 1
+        w = award.uav_id
+        winner = next(b for b in bids if b.uav_id == w)
+        agent = self.agents[w]
+        self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
+        self._set_waiting(w, False)
+        if award.kind == BidKind.RESERVATION.value:
+            agent.won(award, socs[w], t, wait_s=winner.value)
+            self._schedule_reservation_check(w, t)
+        else:
+            agent.won(award, socs[w], t)
+            self._take_off(w, t)
+
+    def _schedule_reservation_check(self, i: int, t: float) -> None:
+        period = self._period
+        if not self.skip_idle:
+            k = math.floor(t / period) + 1
+        else:
+            a = self.agents[i].attempt
+            assert a is not None
+            lo, hi = self._policy_window(
+                self.agents[i], np.array([a.distance_m]), np.array([a.mass_kg]), any_bid=False
+            )
+            ta, _ = self._soc_window_to_time(i, lo, hi)
+            start = min(max(float(ta[0]), t), self.agents[i].reserved_until_s)
+            k = max(math.floor(t / period) + 1, math.ceil(start / period))
+        self._schedule(i, k * period, "prepare", prio=_P_PREPARE)
+
+    def _take_off(self, i: int, t: float) -> None:
+        """UAV ``i`` leaves with its parcel at ``t``: compute how the attempt ends."""
+        agent = self.agents[i]
+        a = agent.attempt
+        assert a is not None
+        cfg, p = self.cfg, self.params
+        s0 = self._soc_at_fc(i, t)
+        rate_m = float(energy.discharge_rate_pct_s(a.mass_kg, self._soh[i], p))
+        t_arrive = max(a.distance_m - cfg.delivery_radius_m, 0.0) / p.speed_m_s
+        thr = agent.abort_soc_percent  # in measured SoC
+        if self._q > 0:  # the measured value first drops to thr when the truth passes:
+            thr = (math.floor(thr / self._q + 1e-9) + 0.5) * self._q
+        t_abort = max(s0 - thr, 0.0) / rate_m
+        self._log(t, "takeoff", i, a.order_id, round(a.soc_takeoff_percent, 9))
+        if t_arrive <= t_abort:
+            soc = s0 - rate_m * t_arrive
+            self._schedule(i, t + t_arrive, "delivered", soc, t_arrive * p.speed_m_s, 0.0)
+        else:
+            soc = s0 - rate_m * t_abort
+            self._schedule(i, t + t_abort, "aborted", soc, t_abort * p.speed_m_s, a.mass_kg)
+
+    def _leg_home(self, i: int, t: float, soc: float, dist_m: float, payload_kg: float) -> None:
+        p = self.params
+        back = max(dist_m - self.cfg.fc_radius_m, 0.0)
+        rate = float(energy.discharge_rate_pct_s(payload_kg, self._soh[i], p))
+        dt = back / p.speed_m_s
+        soc_end = soc - rate * dt
+        # With xi = 0.5 and no FC radius an abort return lands with exactly 0 %: the
+        # paper's "equal energy for the return journey". Only running dry *before* landing
+        # (beyond rounding) loses the UAV.
+        if soc_end < -_SOC_EPS or (soc <= 0.0 and back > 0):
+            self._schedule(i, t + max(soc, 0.0) / rate, "lost")
+        else:
+            self._schedule(i, t + dt, "landed", max(soc_end, 0.0))
+
+    def _on_uav_event(self, i: int, t: float) -> None:
+        ev = self._flight[i]
+        assert ev is not None
+        kind = ev[0]
+        agent = self.agents[i]
+        self._flight[i] = None
+        if kind == "delivered":
+            _, soc, dist, payload = ev
+            a = agent.delivered(t)
+            self.fc.delivered(a.order_id, t, i)
+            self.delivery_times_s.append(t - float(self._arrival[a.order_id]))
+            self._log(t, "delivered", i, a.order_id, None)
+            self._leg_home(i, t, soc, dist, payload)
+        elif kind == "aborted":
+            _, soc, dist, payload = ev
+            a = agent.aborted(t)
+            self.fc.aborted(a.order_id, t, i)
+            self.aborted += 1
+            self._log(t, "aborted", i, a.order_id, None)
+            self._leg_home(i, t, soc, dist, payload)
+        elif kind == "landed":
+            requeue = agent.landed(t)
+            self._soc0[i] = ev[1]
+            self._t0[i] = t
+            self._log(t, "landed", i, requeue, round(ev[1], 9))
+            if requeue is not None:
+                self.fc.requeue(requeue, t)
+            self._refresh_windows(i)
+            self._set_waiting(i, True)
+        elif kind == "lost":
+            order = agent.lost(t)
+            self.lost += 1
+            self._log(t, "lost", i, order, None)
+            if order is not None:  # the FC sends a replacement parcel later
+                self.fc.requeue(order, t, reason="lost")
+        elif kind == "prepare":
+            soc = self._observe(self._soc_at_fc(i, t))
+            assert agent.attempt is not None
+            oid = agent.attempt.order_id
+            outcome = agent.check_reservation(soc, t)
+            if outcome == "go":
+                self._take_off(i, t)
+            elif outcome == "release":  # the order goes back to the queue
+                self._log(t, "released", i, oid, None)
+                self.fc.requeue(oid, t, reason="released")
+                self._refresh_windows(i)
+                self._set_waiting(i, True)
+            else:
+                self._schedule(i, t + self._period, "prepare", prio=_P_PREPARE)
+
+    # -- measurements ------------------------------------------------------------------------
+
+    def _accuracy_setup(self) -> None:
+        cfg = self.cfg
+        n = cfg.accuracy_samples
+        rng = self._acc_rng
+        d = rng.uniform(cfg.distance_min_m, cfg.distance_max_m, n)
+        m = rng.uniform(cfg.mass_min_kg, cfg.mass_max_kg, n)
+        s = rng.uniform(0.0, 100.0, n)
+        self._acc_x = np.column_stack([d, m, s])
+        self._acc_truth = [
+            energy.can_deliver(
+                d,
+                m,
+                s,
+                float(self.soh[i]),
+                xi=cfg.xi,
+                delivery_radius_m=cfg.delivery_radius_m,
+                params=self.params,
+            )
+            for i in range(cfg.uavs)
+        ]
+
+    def _measure_accuracy(self) -> None:
+        if self.cfg.accuracy_samples == 0:
+            return
+        acc = [
+            float(np.mean(a.policy.decide_many(self._acc_x) == truth))
+            for a, truth in zip(self.agents, self._acc_truth, strict=True)
+        ]
+        self.accuracy.append(float(np.mean(acc)))
+
+    # -- main loop -----------------------------------------------------------------------------
+
+    def run(self) -> SimResult:
+        """Run the trial to the end of the horizon and return its metrics."""
+        started = time.perf_counter()
+        cfg = self.cfg
+        horizon = cfg.horizon_s
+        if cfg.accuracy_samples:
+            self._accuracy_setup()
+        for i in range(cfg.uavs):
+            self._refresh_windows(i)
+        week_ends = [k * WEEK_S for k in range(1, n_weeks(horizon)) if k * WEEK_S < horizon]
+        wk = 0
+        arrivals = self._arrival
+        n_orders = self._n_orders
+        while True:
+            t_arr = float(arrivals[self._next_order]) if self._next_order < n_orders else math.inf
+            t_uav, prio, i = self._peek_uav_event()
+            t_week = week_ends[wk] if wk < len(week_ends) else math.inf
+            t_evt = min(t_arr, t_uav, t_week, horizon)
+            slot = self._next_bid_slot(t_evt)
+            if slot is not None:
+                self._auction(slot)
+                continue
+            if t_evt >= horizon:
+                break
+            if t_arr == t_evt:
+                self._on_arrival(self._next_order)
+                self.fc.add_order(self._orders[self._next_order])
+                self._log(t_arr, "order", -1, self._next_order, None)
+                self._next_order += 1
+            elif t_uav == t_evt and prio < _P_WEEK:
+                heapq.heappop(self._heap)
+                self._on_uav_event(i, t_uav)
+            else:
+                self._measure_accuracy()
+                wk += 1
+        self._measure_accuracy()
+        wall = time.perf_counter() - started
+        return self._result(wall)
+
+    def _result(self, wall_s: float) -> SimResult:
+        cfg = self.cfg
+        pending = [r.order.arrival_s for r in self.fc.records.values() if r.status != "delivered"]
+        conf = cfg.to_dict()
+        conf["soh"] = [float(v) for v in self.soh]
+        metrics = summarize(
+            arrivals_s=self._arrival[: self._next_order],
+            delivery_times_s=self.delivery_times_s,
+            pending_arrivals_s=pending,
+            aborted=self.aborted,
+            lost=self.lost,
+            horizon_s=cfg.horizon_s,
+            accuracy_by_week=self.accuracy if cfg.accuracy_samples else None,
+            wall_s=wall_s,
+            config=conf,
+        )
+        metrics["uavs"] = [
+            {
+                "uav_id": a.uav_id,
+                "soh": float(self.soh[a.uav_id]),
+                "delivered": a.delivered_count,
+                "aborted": a.aborted_count,
+                "state": a.state.value,
+            }
+            for a in self.agents
+        ]
+        policies = [
+            a.policy.get_state() if isinstance(a.policy, LinearSvmPolicy) else None
+            for a in self.agents
+        ]
+        return SimResult(
+            metrics=metrics, events=self.events, policies=policies, auctions=self.auctions
+        )
+
+
+def run_trial(config: SimConfig, **kwargs: Any) -> dict[str, Any]:
+    """Run one trial and return its metrics record (see :data:`metrics.METRIC_KEYS`)."""
+    return Simulation(config, **kwargs).run().metrics

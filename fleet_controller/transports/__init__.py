@@ -1,0 +1,1 @@
+"""Implementations of the seams: buses (in-process, MQTT), the MAVLink vehicle, the order store."""

@@ -1,0 +1,1 @@
+"""Views of a running fleet: the terminal dashboard."""

@@ -1,0 +1,111 @@
+"""The flown tracks of a ``fleet run`` as GeoJSON (RFC 7946), for QGIS, geojson.io or a map.
+
+:class:`GeoJsonExport` follows a running fleet as the web view does (every vehicle's
+position samples, thinned to a few metres: :class:`~fleet_controller.ui.tracks.Tracks`)
+and, when the run is over, writes one ``FeatureCollection``:
+
+- one ``Point`` per FC (``"kind": "fc"``; with one shared FC, one point),
+- one ``LineString`` per UAV, its whole flown path (``"kind": "track"``, ``"uav_id"``),
+- one ``Point`` per order, at its customer (``"kind": "customer"``, ``"order_id"``,
+  ``"status"``, ``"uav_id"`` of the UAV that holds or delivered it, ``"mass_kg"``).
+
+Coordinates are ``[longitude, latitude]`` in WGS 84, as RFC 7946 says.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fleet_controller.core.geo import destination
+from fleet_controller.ui.tracks import Tracks
+
+if TYPE_CHECKING:
+    from fleet_controller.runtime.live import LiveRun
+
+__all__ = ["TRACK_TOL_M", "GeoJsonExport"]
+
+TRACK_TOL_M = 5.0  #: a point is kept where the path bends by more than this
+
+
+class GeoJsonExport:
+    """Follows a running fleet's positions; :meth:`close` writes the GeoJSON file.
+
+    The file is opened at once, so an unwritable path is an error before the run starts.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = self.path.open("w")
+        except OSError as exc:
+            raise ValueError(f"--geojson {str(path)!r}: cannot write: {exc.strerror}") from None
+        self.tracks = Tracks(tol_m=TRACK_TOL_M, max_points=None)
+        self.run: LiveRun | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+
+    def attach(self, run: LiveRun) -> None:
+        """Start following ``run`` (inside its event loop)."""
+        self.run = run
+        self._tasks = self.tracks.follow(run, "geojson")
+
+    def collection(self) -> dict[str, Any]:
+        """The ``FeatureCollection`` of what was seen so far."""
+        features: list[dict[str, Any]] = []
+        homes: dict[tuple[float, float], list[int]] = {}
+        run = self.run
+        agents = run.agents if run is not None else []
+        for s in agents:
+            h = s.vehicle.home
+            homes.setdefault((round(h[0], 7), round(h[1], 7)), []).append(s.uav_id)
+        for (lat, lon), uavs in homes.items():
+            features.append(_point(lat, lon, kind="fc", uav_ids=uavs))
+        for uid, points in sorted(self.tracks.points.items()):
+            if len(points) >= 2:
+                coords = [[lon, lat] for lat, lon in points]
+                features.append(
+                    {
+                        "type": "Feature",
+                        "geometry": {"type": "LineString", "coordinates": coords},
+                        "properties": {"kind": "track", "uav_id": uid},
+                    }
+                )
+        fc = run.fc if run is not None else None
+        if fc is not None and agents:
+            home = agents[0].vehicle.home
+            for oid, rec in sorted(fc.fc.records.items()):
+                o = rec.order
+                lat, lon = destination(home, o.bearing_deg, o.distance_m)
+                features.append(
+                    _point(
+                        lat,
+                        lon,
+                        kind="customer",
+                        order_id=oid,
+                        status=rec.status.value,
+                        uav_id=rec.uav_id,
+                        mass_kg=round(o.mass_kg, 3),
+                        distance_m=round(o.distance_m, 1),
+                    )
+                )
+        return {"type": "FeatureCollection", "features": features}
+
+    async def close(self) -> None:
+        """Stop following; write the file (the newest points made final)."""
+        await self.tracks.stop(self._tasks)
+        try:
+            json.dump(self.collection(), self._f, separators=(",", ":"))
+            self._f.write("\n")
+        finally:
+            self._f.close()
+
+
+def _point(lat: float, lon: float, **properties: Any) -> dict[str, Any]:
+    return {
+        "type": "Feature",
+        "geometry": {"type": "Point", "coordinates": [round(lon, 7), round(lat, 7)]},
+        "properties": properties,
+    }

@@ -1,0 +1,203 @@
+"""Helpers for the tests that fly real SITL (``-m sitl``): a launcher running in a thread of
+its own and a blocking pymavlink ground station that keeps the copter's sim time."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")  # for pymavlink.mavutil in these tests only
+
+from fleet_controller.sitl import SitlConfig, SitlFleet, find_binary, port_free, ports_of
+
+ACCEPTED, TEMP, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+NAN = float("nan")
+#: what PX4's offboard link streams unprompted that these tests do not read
+PX4_NOISE = (4, 29, 30, 31, 32, 36, 42, 74, 83, 85, 105, 111, 132, 141, 230, 241, 331, 436,
+             12901, 12902)  # fmt: skip
+
+
+def binary_or_skip(autopilot: str) -> str:
+    """The SITL binary from ``$ARDUCOPTER`` / ``$PX4_SITL``; skip the test without one."""
+    var = "ARDUCOPTER" if autopilot == "ardupilot" else "PX4_SITL"
+    if not os.environ.get(var):
+        pytest.skip(f"${var} is not set (path to the {autopilot} SITL binary)")
+    binary = find_binary(autopilot)
+    if binary is None:
+        pytest.skip(f"${var}={os.environ[var]!r} is not an executable file")
+    return binary
+
+
+def free_instances(autopilot: str, n: int) -> int:
+    """The first instance >= 5 (PX4 >= 5, <= 9) whose ports are all free, else skip."""
+    top = 10 - n if autopilot == "px4" else 60
+    for first in range(5, top + 1):
+        ports = [p for k in range(n) for p in ports_of(autopilot, first + k)]
+        if all(port_free(proto, port) for proto, port, _ in ports):
+            return first
+    pytest.skip(f"no {n} {autopilot} SITL instances with free ports")
+
+
+class SitlThread:
+    """A :class:`SitlFleet` entered in a thread with its own event loop (for blocking tests).
+
+    ``call(coro_fn)`` runs ``coro_fn(fleet)`` on that loop and returns its result.
+    """
+
+    def __init__(self, config: SitlConfig) -> None:
+        self.config = config
+        self.fleet: SitlFleet | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread = threading.Thread(target=self._main, name="sitl-launcher", daemon=True)
+
+    def __enter__(self) -> SitlThread:
+        self.started_wall_s = time.monotonic()
+        self._thread.start()
+        self._ready.wait(300)
+        if self._error is not None:
+            raise self._error
+        assert self.fleet is not None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(60)
+
+    def call(self, fn: Callable[[SitlFleet], Any], timeout: float = 60.0) -> Any:
+        assert self._loop is not None and self.fleet is not None
+        fut = asyncio.run_coroutine_threadsafe(fn(self.fleet), self._loop)
+        return fut.result(timeout)
+
+    def _main(self) -> None:
+        async def body() -> None:
+            self._loop = asyncio.get_running_loop()
+            self._stop = asyncio.Event()
+            try:
+                async with SitlFleet(self.config) as fleet:
+                    self.fleet = fleet
+                    self._ready.set()
+                    await self._stop.wait()
+            except BaseException as exc:  # reported to the test thread
+                self._error = exc
+                self._ready.set()
+
+        asyncio.run(body())
+
+
+class Gcs:
+    """A blocking pymavlink ground station that keeps the copter's sim time (``t``)."""
+
+    def __init__(self, url: str, sysid: int, *, source_system: int = 250) -> None:
+        from pymavlink import mavutil
+
+        self.m = mavutil.mavlink_connection(url, source_system=source_system, source_component=190)
+        self.sysid = sysid
+        self.t = 0.0
+        self.last: dict[str, Any] = {}
+        self.texts: list[tuple[float, str]] = []
+
+    def close(self) -> None:
+        self.m.close()
+
+    def _note(self, msg: Any) -> bool:
+        if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.sysid:
+            return False
+        tb = getattr(msg, "time_boot_ms", None)
+        if tb is not None and msg.get_type() != "HEARTBEAT":
+            self.t = max(self.t, tb / 1000.0)
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() != 1:
+            return False
+        self.last[msg.get_type()] = msg
+        if msg.get_type() == "STATUSTEXT":
+            self.texts.append((self.t, msg.text))
+        return True
+
+    def wait(self, types: Any, cond: Callable[[Any], bool] = lambda m: True, timeout: float = 30.0):
+        """The next message of ``types`` satisfying ``cond`` (None on timeout)."""
+        types = [types] if isinstance(types, str) else list(types)
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.m.recv_match(blocking=True, timeout=min(left, 0.2))
+            if msg is None or not self._note(msg):
+                continue
+            if msg.get_type() in types and cond(msg):
+                return msg
+        return None
+
+    def idle(self, wall_s: float) -> None:
+        """Read (and note) everything for ``wall_s`` seconds."""
+        self.wait([], timeout=wall_s)
+
+    def until_sim(self, sim_s: float, *, timeout: float = 120.0) -> None:
+        """Read until the copter's own clock has advanced by ``sim_s``."""
+        t_end = self.t + sim_s
+        self.wait("SYSTEM_TIME", lambda m: self.t >= t_end, timeout=timeout)
+
+    def command(self, command: int, *params: float, timeout: float = 3.0) -> int | None:
+        """COMMAND_LONG, sent up to 3 times until its COMMAND_ACK; the result (None: none)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(3):
+            self.m.mav.command_long_send(self.sysid, 1, command, attempt, *p)
+            ack = self.wait("COMMAND_ACK", lambda a: a.command == command, timeout=timeout / 3)
+            if ack is not None:
+                return int(ack.result)
+        return None
+
+    def command_int(self, command: int, frame: int, p1_4, x: int, y: int, z: float) -> int | None:
+        """COMMAND_INT, sent up to 3 times until its COMMAND_ACK; the result (None: none)."""
+        for _ in range(3):
+            self.m.mav.command_int_send(self.sysid, 1, frame, command, 0, 0, *p1_4, x, y, z)
+            ack = self.wait("COMMAND_ACK", lambda a: a.command == command, timeout=1.0)
+            if ack is not None:
+                return int(ack.result)
+        return None
+
+    def quiet(self, keep: dict[int, float]) -> None:
+        """Switch off every stream but ``keep`` (PX4 streams ~30 messages at up to 50 Hz;
+        a Python reader under load would drop ACKs among them)."""
+        for msg_id in PX4_NOISE:
+            self.command(511, msg_id, -1)
+        self.streams(keep)
+
+    def streams(self, rates_hz: dict[int, float]) -> None:
+        for msg_id, hz in rates_hz.items():
+            assert self.command(511, msg_id, 1e6 / hz) == ACCEPTED, msg_id
+
+    def heartbeat(self) -> Any:
+        return self.wait("HEARTBEAT", timeout=10)
+
+    def armed(self) -> bool:
+        hb = self.last.get("HEARTBEAT")
+        return bool(hb is not None and hb.base_mode & 128)
+
+    def wait_disarmed(self, timeout: float = 60.0) -> Any:
+        return self.wait("HEARTBEAT", lambda h: not h.base_mode & 128, timeout=timeout)
+
+    def wait_armed(self, timeout: float = 10.0) -> Any:
+        return self.wait("HEARTBEAT", lambda h: h.base_mode & 128, timeout=timeout)
+
+    def rel_alt_m(self) -> float:
+        g = self.last.get("GLOBAL_POSITION_INT")
+        return float("nan") if g is None else g.relative_alt / 1000.0
+
+    def arm_when_ready(self, *, guided: bool, timeout: float = 120.0) -> float:
+        """Arm (GUIDED first for ArduPilot) as soon as the autopilot accepts; its sim time."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if guided:
+                assert self.command(176, 1, 4) == ACCEPTED
+            if self.command(400, 1) == ACCEPTED:
+                self.wait_armed()
+                return self.t
+            self.idle(0.5)
+        raise AssertionError(f"the copter never accepted arming; it said {self.texts[-8:]}")

@@ -1,0 +1,95 @@
+"""The Clock seam: every clock passes the conformance suite; the virtual clock autojumps."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from contextlib import AsyncExitStack
+
+import pytest
+
+from fleet_controller.core.config import SimConfig
+from fleet_controller.runtime.clock import ScaledClock, VirtualClock
+from fleet_controller.runtime.live import LiveConfig, run_live
+from fleet_controller.sim import fleet_soh
+from fleet_controller.testing import FakeVehicle, check_clock
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: ScaledClock(1.0),
+        lambda: ScaledClock(1000.0),
+        lambda: ScaledClock(5, time_fn=time.time, offset_s=-3600.0),
+        lambda: VirtualClock(),
+        lambda: VirtualClock(300.0),
+        lambda: VirtualClock(10.0, autojump_threshold_s=0.001),
+    ],
+    ids=["scaled-1", "scaled-1000", "scaled-unix-offset", "virtual-1", "virtual-300", "virtual-io"],
+)
+def test_every_clock_passes_the_conformance_suite(make) -> None:
+    check_clock(make)
+
+
+class _EarlyClock(ScaledClock):
+    """A broken clock: wakes half way."""
+
+    async def sleep_until(self, t_s: float) -> None:
+        await super().sleep_until(self.now() + (t_s - self.now()) / 2)
+
+
+def test_the_suite_catches_a_clock_that_wakes_early() -> None:
+    with pytest.raises(AssertionError, match="sleep_until_reaches_its_time"):
+        check_clock(lambda: _EarlyClock(100.0))
+
+
+def test_bad_speedups_are_refused_naming_the_value() -> None:
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "2"):
+        with pytest.raises(ValueError, match="speedup"):
+            ScaledClock(bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="autojump_threshold_s"):
+        VirtualClock(autojump_threshold_s=-1)
+
+
+def test_virtual_time_jumps_straight_to_the_next_timer() -> None:
+    clock = VirtualClock(60.0)
+    woke: list[float] = []
+
+    async def main() -> None:
+        async def later(wall_s: float) -> None:
+            await asyncio.sleep(wall_s)
+            woke.append(clock.now())
+
+        await asyncio.gather(later(3600.0), later(60.0), clock.sleep_until(7200.0))
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(asyncio.Event().wait(), 10.0)
+
+    clock.run(main())
+    # the timers fired at exactly their virtual times (sim = 60 x wall), in order
+    assert woke == [3600.0, 216000.0]
+    assert clock.now() == 216000.0 + 600.0
+
+
+async def _fleet_hours(clock: VirtualClock, hours: float) -> dict:
+    sim = SimConfig(uavs=4, tau_min=6.0, seed=11, xi=0.55)
+    soh = fleet_soh(sim)
+    async with AsyncExitStack() as stack:
+        vs = [
+            await stack.enter_async_context(
+                FakeVehicle(uav_id=i, clock=clock, soh=float(soh[i]), energy=sim.energy)
+            )
+            for i in range(sim.uavs)
+        ]
+        cfg = LiveConfig(sim=sim, hours=hours, speedup=clock.speedup)
+        return await run_live(cfg, vehicles=vs, clock=clock)
+
+
+def test_a_fleet_flies_hours_on_the_virtual_clock_and_repeats_exactly() -> None:
+    runs = []
+    for _ in range(2):
+        clock = VirtualClock(200.0)
+        m = clock.run(_fleet_hours(clock, 2.0))
+        runs.append({k: m[k] for k in ("orders", "delivered", "aborted", "lost", "pending")})
+        assert m["lost"] == 0 and m["delivered"] > 0
+        assert m["sim_hours"] == pytest.approx(2.0, abs=0.01)
+    assert runs[0] == runs[1]
