@@ -48,13 +48,16 @@ HOURS = 2.0
 SEED = 7
 TAU_MIN = 6.0
 HANG_S = 120.0  # only against hangs
-EXPERIMENT = ["--uavs", str(UAVS), "--seed", str(SEED), "--tau", str(TAU_MIN)]
 
 
-def _sim(hours: float = HOURS) -> SimConfig:
+def _sim(hours: float = HOURS, tau_min: float = TAU_MIN) -> SimConfig:
     return SimConfig.from_mapping(
-        {"uavs": UAVS, "seed": SEED, "tau_min": TAU_MIN, "weeks": max(hours, HOURS) / 168.0}
+        {"uavs": UAVS, "seed": SEED, "tau_min": tau_min, "weeks": max(hours, HOURS) / 168.0}
     )
+
+
+def _experiment(tau_min: float = TAU_MIN) -> list[str]:
+    return ["--uavs", str(UAVS), "--seed", str(SEED), "--tau", str(tau_min)]
 
 
 class Procs:
@@ -144,7 +147,12 @@ async def emulated_fleet(
 
 
 def start_agents(
-    procs: Procs, fleet: mav_sim.EmulatedFleet, url: str, state: Path, speedup: float = SPEEDUP
+    procs: Procs,
+    fleet: mav_sim.EmulatedFleet,
+    url: str,
+    state: Path,
+    speedup: float = SPEEDUP,
+    tau_min: float = TAU_MIN,
 ) -> None:
     for i, ep in enumerate(fleet.endpoints):
         procs.spawn(
@@ -160,12 +168,17 @@ def start_agents(
             str(speedup),
             "--state-dir",
             str(state),
-            *EXPERIMENT,
+            *_experiment(tau_min),
         )
 
 
 def fc_argv(
-    url: str, store: Path, *extra: str, speedup: float = SPEEDUP, hours: float = HOURS
+    url: str,
+    store: Path,
+    *extra: str,
+    speedup: float = SPEEDUP,
+    hours: float = HOURS,
+    tau_min: float = TAU_MIN,
 ) -> list[str]:
     return [
         "fc",
@@ -178,7 +191,7 @@ def fc_argv(
         "--hours",
         str(hours),
         "--json",
-        *EXPERIMENT,
+        *_experiment(tau_min),
         *extra,
     ]
 
@@ -223,15 +236,26 @@ class Observer:
             await asyncio.sleep(0.1)
 
 
-def check_store(store_path: Path, horizon_s: float) -> list[Any]:
-    """Every seeded order up to the horizon is stored once; histories are consistent."""
+def check_store(
+    store_path: Path, horizon_s: float, stopped: bool = False, tau_min: float = TAU_MIN
+) -> list[Any]:
+    """Every seeded order up to the horizon is stored once; histories are consistent.
+
+    ``stopped``: the FC was stopped before its horizon, between two advertisement slots,
+    so an order that arrived in the last slot's 2 s may not have been taken in yet.
+    """
     with OrderStore(store_path) as store:
         orders = store.load()
-    arrival = order_schedule(_sim(horizon_s / 3600.0))[0]
+    arrival = order_schedule(_sim(horizon_s / 3600.0, tau_min))[0]
     expected = set(np.flatnonzero(arrival <= horizon_s).tolist())
     generated = [s.order.order_id for s in orders if s.source == "generated"]
     assert len(generated) == len(set(generated))
-    assert set(generated) == expected, "lost or duplicated seeded orders"
+    if stopped:
+        slot_s = _sim().advert_period_s
+        surely = set(np.flatnonzero(arrival <= horizon_s - 2 * slot_s).tolist())
+        assert surely <= set(generated) <= expected, "lost or duplicated seeded orders"
+    else:
+        assert set(generated) == expected, "lost or duplicated seeded orders"
     for s in orders:
         holder: int | None = None
         delivered = 0
@@ -360,9 +384,19 @@ async def test_an_agent_killed_for_good_loses_its_order_to_another_uav(
 ) -> None:
     """Issue 13.2: SIGKILL an agent in mid-mission and never restart it."""
     store = tmp_path / "fc.sqlite"
+    # The order goes back to the queue at its mission deadline (about 2,000 s after the
+    # award) and then waits for a UAV with the charge to bid for it: a 100 W charger takes
+    # hours to refill a battery, and in the paper's queue the first order advertised after
+    # a UAV's charge crosses its threshold is the one it takes, not always the oldest. With
+    # an order every 6 min the backlog grows to dozens and the order may wait all day, so
+    # here orders come every 30 min; the FC runs until the order is delivered again (at
+    # most 12 h) and is then stopped as an operator would; the UAV killed is never the one
+    # with the healthiest battery.
+    hours, tau = 12.0, 30.0
+    healthiest = int(np.argmax(fleet_soh(_sim())))
     async with emulated_fleet() as fleet, Observer(mqtt_broker.url) as obs:
-        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state")
-        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store))
+        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state", tau_min=tau)
+        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store, hours=hours, tau_min=tau))
 
         def in_flight() -> tuple[int, int] | None:
             """A UAV flying an easy order (so another UAV will deliver it)."""
@@ -370,7 +404,11 @@ async def test_an_agent_killed_for_good_loses_its_order_to_another_uav(
             for msg in list(obs.messages):
                 if isinstance(msg, Award):
                     awards[msg.uav_id] = msg
-                elif isinstance(msg, UavStatus) and msg.state is UavState.DELIVER:
+                elif (
+                    isinstance(msg, UavStatus)
+                    and msg.state is UavState.DELIVER
+                    and msg.uav_id != healthiest
+                ):
                     a = awards.get(msg.uav_id)  # its status after its latest award
                     if a is not None and a.distance_m < 3500 and a.mass_kg < 3.0:
                         return msg.uav_id, a.order_id
@@ -382,15 +420,31 @@ async def test_an_agent_killed_for_good_loses_its_order_to_another_uav(
         uid, order_id = picked
         procs.procs[uid].kill()  # agents were spawned first, in UAV order
         assert await procs.wait(procs.procs[uid]) == -signal.SIGKILL
-        delivered_before_kill = any(
-            r.order_id == order_id and r.uav_id == uid and r.outcome == "delivered"
-            for r in obs.of(DeliveryReport)
+
+        def delivered_by() -> set[int]:
+            return {
+                r.uav_id
+                for r in obs.of(DeliveryReport)
+                if r.order_id == order_id and r.outcome == "delivered"
+            }
+
+        delivered_before_kill = uid in delivered_by()
+        run_s = hours * 3600.0 / SPEEDUP + HANG_S
+        await obs.wait_for(
+            lambda: bool(delivered_by()) or fc.poll() is not None,
+            f"order {order_id} delivered again",
+            timeout_s=run_s,
         )
+        stopped = fc.poll() is None
+        if stopped:
+            fc.send_signal(signal.SIGTERM)
         rc = await procs.wait(fc)
-        assert rc == 0, procs.log("fc")
+        assert rc == (130 if stopped else 0), procs.log("fc")  # 130: stopped early
     m = fc_result(procs, "fc")
+    assert m.get("stopped_early", False) == stopped
     assert uid in m["missing"]
-    orders = {s.order.order_id: s for s in check_store(store, HOURS * 3600)}
+    stored = check_store(store, m["sim_hours"] * 3600, stopped=stopped, tau_min=tau)
+    orders = {s.order.order_id: s for s in stored}
     history = orders[order_id].history
     events = [e for _, e, _ in history]
     if delivered_before_kill:  # lost the race on a loaded machine: it had just delivered
@@ -462,7 +516,7 @@ async def test_agents_killed_in_flight_and_restarted_lose_nothing(
                 f"agent{uid}",
                 "agent", "--uav-id", str(uid), "--mavlink", fleet.endpoints[uid].pymavlink_url,
                 "--mqtt", mqtt_broker.url, "--speedup", str(speedup), "--state-dir", str(state),
-                *EXPERIMENT,
+                *_experiment(),
             )  # fmt: skip
         rc = await procs.wait(fc)
         assert rc == 0, procs.log("fc")
@@ -514,7 +568,7 @@ async def test_orders_submitted_over_mqtt_and_file(
             "--hours",
             "24",
             "--json",
-            *EXPERIMENT,
+            *_experiment(),
         )
         await procs.wait_ready("fc")
         await obs.bus.publish(OrderRequest(distance_m=2000, mass_kg=1.5, request_id="mq-ok"))
