@@ -63,6 +63,8 @@ def test_streams_are_independent_of_strategy_and_horizon() -> None:
     n = a._n_orders
     np.testing.assert_array_equal(a._arrival, b._arrival[:n])
     np.testing.assert_array_equal(a._dist, b._dist[:n])
+    np.testing.assert_array_equal(a._mass, b._mass[:n])
+    np.testing.assert_array_equal(a._bearing, b._bearing[:n])  # where a live run flies
 
 
 def test_metrics_record_and_conservation() -> None:

@@ -30,8 +30,9 @@ __all__ = ["PolicySet", "build_agents", "fleet_soh", "order_schedule", "streams"
 
 
 def streams(seed: int) -> list[np.random.SeedSequence]:
-    """Independent streams: arrivals, distances, masses, SoH, per-UAV agents, accuracy."""
-    return np.random.SeedSequence(seed).spawn(6)
+    """Independent streams: arrivals, distances, masses, SoH, per-UAV agents, accuracy,
+    bearings (added last: a child's stream depends only on its index)."""
+    return np.random.SeedSequence(seed).spawn(7)
 
 
 def order_schedule(
@@ -59,7 +60,7 @@ def order_schedule(
         d = rng_d.uniform(config.distance_min_m, config.distance_max_m, n)
     else:  # uniform over the annulus area, as the authors' code draws it
         d = np.sqrt(rng_d.uniform(config.distance_min_m**2, config.distance_max_m**2, n))
-    bearing = rng_d.uniform(0.0, 360.0, n)
+    bearing = np.random.default_rng(s[6]).uniform(0.0, 360.0, n)
     m = rng_m.uniform(config.mass_min_kg, config.mass_max_kg, n)
     return t, d, m, bearing
 
