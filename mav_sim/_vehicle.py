@@ -522,9 +522,10 @@ class EmulatedVehicle:
 
     @property
     def soc_percent(self) -> float:
-        """True state of charge (%), charging applied up to the last advance."""
+        """True state of charge (%), charging applied up to the last advance; never below
+        0 (the model's SoC may end a hair below it where the battery ran out)."""
         self._apply_charge()
-        return self.battery.soc_percent
+        return max(0.0, self.battery.soc_percent)
 
     def _draw(self) -> tuple[float, float]:
         """(power W, discharge %/s) for the current payload and SoH, from ``energy/``."""
