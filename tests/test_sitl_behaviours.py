@@ -193,6 +193,7 @@ def test_real_ardupilot_refusal_codes(ap: Gcs) -> None:
         "mode99": ap.command(176, 1, 99),
         "interval230": ap.command(511, 230, 100_000),
         "request12345": ap.command(512, 12345),
+        "request_heartbeat": ap.command(512, 0),
         "takeoff_disarmed": ap.command(22, 0, 0, 0, 0, 0, 0, 10),
     }
     ap.arm_when_ready(guided=True)
@@ -213,6 +214,7 @@ def test_real_ardupilot_refusal_codes(ap: Gcs) -> None:
         "mode99": FAILED,
         "interval230": DENIED,
         "request12345": FAILED,
+        "request_heartbeat": ACCEPTED,
         "takeoff_disarmed": FAILED,
         "disarm_air": FAILED,
         "takeoff_air": FAILED,
@@ -254,6 +256,7 @@ def test_real_px4_refusal_codes(p4: Gcs) -> None:
         "interval193": p4.command(511, 193, 100_000),
         "interval0": p4.command(511, 0, 500_000),
         "request12345": p4.command(512, 12345),
+        "request_heartbeat": p4.command(512, 0),
     }
     p4.arm_when_ready(guided=False)
     assert p4.command(22, *[NAN] * 6, alt + 10) == ACCEPTED
@@ -269,6 +272,7 @@ def test_real_px4_refusal_codes(p4: Gcs) -> None:
         "interval193": FAILED,
         "interval0": FAILED,
         "request12345": DENIED,
+        "request_heartbeat": ACCEPTED,
         "disarm_air": TEMP,
         "takeoff_air": ACCEPTED,
     }

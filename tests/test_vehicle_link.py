@@ -172,7 +172,7 @@ async def test_signing_against_a_signing_emulator() -> None:
 class RawPeer(asyncio.DatagramProtocol):
     """A minimal MAVLink 'vehicle': heartbeats on demand, scripted answers, a record."""
 
-    def __init__(self, *, sysid: int = 7, autopilot: int = 12) -> None:
+    def __init__(self, *, sysid: int = 7, autopilot: int = 12, beating: bool = True) -> None:
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mavlink2.MAVLink(None)
         self.sysid = sysid
@@ -181,7 +181,7 @@ class RawPeer(asyncio.DatagramProtocol):
         self.remote: tuple[str, int] | None = None
         self.received: list[Any] = []
         self.answer: Any = None  # callable(peer, msg) or None: never answer
-        self.beating = True
+        self.beating = beating
 
     def connection_made(self, transport: Any) -> None:
         self.transport = transport
@@ -293,6 +293,32 @@ async def test_duplicate_foreign_and_progress_acks_are_harmless() -> None:
             with pytest.raises(CommandRejected) as info:
                 await v.land()
             assert info.value.command == 21 and info.value.result == 2  # type: ignore[attr-defined]
+
+
+@pytest.mark.network
+async def test_an_autopilot_heard_before_its_heartbeat_is_asked_for_one() -> None:
+    """A link opened next to a running vehicle (an agent restarted in mid-flight) asks for
+    the HEARTBEAT with REQUEST_MESSAGE as soon as the autopilot's telemetry arrives, instead
+    of waiting up to a heartbeat period; a ground station's messages are not asked."""
+
+    def answer(peer: RawPeer, msg: Any) -> None:
+        if msg.get_type() == "COMMAND_LONG" and msg.command == 512 and msg.param1 == 0:
+            peer.ack(512, 0)
+            peer.heartbeat()
+
+    async with raw_peer(beating=False) as (peer, url), MavlinkLink(url) as link:
+        peer.answer = answer  # it beats only when asked
+        gcs = mavlink2.MAVLink(None, srcSystem=9, srcComponent=190)
+        peer.transport.sendto(gcs.attitude_encode(1, 0, 0, 0, 0, 0, 0).pack(gcs), peer.remote)
+        found = asyncio.create_task(link.vehicle(timeout_s=10, config=NO_STREAMS))
+        while not found.done():
+            peer.position(1000)  # the autopilot's telemetry, no HEARTBEAT
+            await asyncio.sleep(0.02)
+        async with await found as v:
+            assert v.sysid == 7 and v.autopilot == "px4"
+        asks = _commands(peer, 512)
+        assert asks and all(m.target_system == 7 and m.target_component == 1 for m in asks)
+        assert len(asks) <= 1 + len(peer.received) // 5  # rate-limited, not one per message
 
 
 @pytest.mark.network

@@ -227,6 +227,7 @@ async def test_ardupilot_refusal_codes(udp_ports, gcs_class) -> None:
             "mode99": gcs.command(1, 176, 1, 99),
             "interval230": gcs.command(1, 511, 230, 100_000),
             "request12345": gcs.command(1, 512, 12345),
+            "request_heartbeat": gcs.command(1, 512, 0),
         }
         assert gcs.command(1, 176, 1, GUIDED) == ACCEPTED
         assert gcs.command(1, 400, 1) == ACCEPTED
@@ -248,6 +249,7 @@ async def test_ardupilot_refusal_codes(udp_ports, gcs_class) -> None:
         "mode99": FAILED,
         "interval230": DENIED,
         "request12345": FAILED,
+        "request_heartbeat": ACCEPTED,
         "disarm_air": FAILED,
         "takeoff_air": FAILED,
         "loiter_no_change": DENIED,
@@ -424,6 +426,7 @@ async def test_px4_refusal_codes(udp_ports, gcs_class) -> None:
         got["interval193"] = gcs.command(1, 511, 193, 100_000)
         got["interval0"] = gcs.command(1, 511, 0, 500_000)
         got["request12345"] = gcs.command(1, 512, 12345)
+        got["request_heartbeat"] = gcs.command(1, 512, 0)
         wait_ready(gcs, 1)
         assert gcs.command(1, 400, 1) == ACCEPTED
         assert gcs.command(1, 22, *[NAN] * 6, cfg.home_alt_m + 10) == ACCEPTED
@@ -439,6 +442,7 @@ async def test_px4_refusal_codes(udp_ports, gcs_class) -> None:
         "interval193": FAILED,
         "interval0": FAILED,
         "request12345": DENIED,
+        "request_heartbeat": ACCEPTED,
         "disarm_air": TEMP,
         "takeoff_air": ACCEPTED,
     }

@@ -411,6 +411,8 @@ class _Seen:
 
 
 _SEQ_WINDOW = 40  # frames looked at for interleaved sequence numbers
+_PROMPT_PERIOD_S = 0.2  # REQUEST_MESSAGE(HEARTBEAT) at most this often per unknown sysid
+MAV_COMP_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
 _SEQ_JUMP = 16  # a gap this big (mod 256) is not loss on one link
 _NEW_STREAM_WINDOW_TICKS = 60 * TICKS_PER_S  # MAVLink's rule: a new stream <= 1 min old
 
@@ -581,6 +583,8 @@ class MavlinkLink:
         self._seen: dict[int, _Seen] = {}
         self._new_vehicle = asyncio.Event()
         self._claimed: set[int] = set()
+        self._waiting = 0  # wait_sysid() calls in progress
+        self._prompted: dict[int, float] = {}  # sysid -> when its HEARTBEAT was asked for
         self._handlers: dict[int, Callable[[Any], None]] = {}
         self._loops = BackgroundTasks()
         self._closed = False
@@ -732,6 +736,7 @@ class MavlinkLink:
             free = [s for s in sorted(self._seen) if s not in self._claimed]
             return free[0] if free else None
 
+        self._waiting += 1
         try:
             async with asyncio.timeout(timeout_s):
                 while pick() is None:
@@ -751,6 +756,8 @@ class MavlinkLink:
             raise LinkTimeout(
                 f"{self.url}: no HEARTBEAT from any vehicle in {timeout_s:g} s"
             ) from exc
+        finally:
+            self._waiting -= 1
         found = pick()
         assert found is not None
         return found
@@ -824,11 +831,26 @@ class MavlinkLink:
                 seen.heartbeat, seen.heartbeat_s = msg, time.monotonic()
                 if addr is not None:
                     self._check_addresses(sysid, seen, addr, seen.heartbeat_s)
+        elif seen is None and self._waiting and msg.get_srcComponent() == MAV_COMP_AUTOPILOT1:
+            self._prompt_heartbeat(sysid, addr)
         if seen is not None and msg.get_srcComponent() == seen.compid:
             self._check_sequence(sysid, seen, msg.get_seq())
         handler = self._handlers.get(sysid)
         if handler is not None:
             handler(msg)
+
+    def _prompt_heartbeat(self, sysid: int, addr: tuple[str, int] | None) -> None:
+        """Ask an autopilot heard before its HEARTBEAT for one (REQUEST_MESSAGE): a link
+        opened next to a flying vehicle (an agent restarted in mid-mission) knows it in
+        milliseconds instead of waiting up to a heartbeat period (1 s wall clock)."""
+        now = time.monotonic()
+        if now - self._prompted.get(sysid, -math.inf) < _PROMPT_PERIOD_S:
+            return
+        self._prompted[sysid] = now
+        msg = self.mav.command_long_encode(
+            sysid, MAV_COMP_AUTOPILOT1, CMD_REQUEST_MESSAGE, 0, MSG_HEARTBEAT, 0, 0, 0, 0, 0, 0
+        )
+        self.send(msg, addr=addr)
 
     # ------------------------------------------------------------------ duplicate sysids
 
@@ -872,11 +894,13 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ send
 
-    def send(self, msg: Any, sysid: int | None = None) -> None:
+    def send(
+        self, msg: Any, sysid: int | None = None, *, addr: tuple[str, int] | None = None
+    ) -> None:
         """Encode and send ``msg`` (a pymavlink message built with ``self.mav``).
 
         With ``udpin``, a message for ``sysid`` goes to the address that sysid speaks
-        from; a broadcast (``sysid=None``) goes to every address heard.
+        from (or ``addr``); a broadcast (``sysid=None``) goes to every address heard.
         """
         t = self._transport
         if t is None or t.is_closing():
@@ -891,7 +915,9 @@ class MavlinkLink:
         elif self._scheme == "udpout":
             t.sendto(buf)  # type: ignore[attr-defined]
         else:
-            if sysid is not None:
+            if addr is not None:
+                addrs = {addr}
+            elif sysid is not None:
                 seen = self._seen.get(sysid)
                 addrs = {seen.addr} if seen is not None and seen.addr is not None else set()
             else:
