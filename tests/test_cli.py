@@ -126,3 +126,30 @@ def test_a_missing_orders_file_is_a_configuration_error(tmp_path: Path, capsys) 
     assert main(["run", "--hours", "0.01", "--orders-file", str(missing)]) == 2
     err = capsys.readouterr().err
     assert str(missing) in err and "no such file" in err
+
+
+@pytest.mark.parametrize(
+    ("command", "option"),
+    [
+        ("run", "--hours"),
+        ("emulate", "--vehicles"),
+        ("fc", "--bid-window"),
+        ("agent", "--cruise-alt"),
+        ("sweep", "--runs"),
+        ("report", "--out"),
+        ("sitl", "--vehicles"),
+        ("broker-config", "--port"),
+    ],
+)
+def test_every_command_shows_its_defaults_in_help(command: str, option: str, capsys) -> None:
+    with pytest.raises(SystemExit) as info:
+        main([command, "--help"])
+    assert info.value.code == 0
+    lines = capsys.readouterr().out.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.strip().startswith(option + " "))
+    entry = [lines[start]]
+    for line in lines[start + 1 :]:  # its wrapped help, up to the next option or section
+        if not line.startswith("    ") or line.strip().startswith("-"):
+            break
+        entry.append(line)
+    assert "default" in " ".join(entry), entry

@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.transports.broker import BrokerSetup, BrokerTls, write_broker_config
 from fleet_controller.transports.mqtt import check_topic_prefix
 
@@ -100,6 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``fleet broker-config``."""
     p = sub.add_parser(
         "broker-config",
+        formatter_class=DefaultsFormatter,
         help="write a mosquitto config, password file and ACL with one account per UAV",
         description="Write a mosquitto 2.x setup for a split deployment: fleet.conf "
         "(listeners, no anonymous clients, client id = user name), passwd (PBKDF2-SHA512), "

@@ -8,6 +8,7 @@ import signal
 import sys
 from typing import Any
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import add_signing_arguments, home_arg, signing_from_args
 from mav_sim import AUTOPILOTS, EmulatedFleet, EmulatorConfig
 
@@ -26,6 +27,7 @@ def register(subparsers: Any) -> None:
     """Add the ``emulate`` sub-command to the ``fleet`` parser."""
     p = subparsers.add_parser(
         "emulate",
+        formatter_class=DefaultsFormatter,
         help="run emulated MAVLink multicopters (PX4/ArduPilot SITL style) until Ctrl-C",
         description=(
             "Run N emulated multicopters. Vehicle i sends MAVLink to HOST:(BASE_PORT+i) "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.experiments.report import build_report
 
 # -- command line ------------------------------------------------------------------------
@@ -39,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``fleet report``."""
     p = sub.add_parser(
         "report",
+        formatter_class=DefaultsFormatter,
         help="the paper's figures (PNG, SVG) and summary.md from sweep records",
         description="Draw Fig. 3-5 of the paper from the records of fleet sweep and write "
         "summary.md (medians per condition next to the numbers the paper quotes).",

@@ -332,7 +332,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     r.add_argument(
         "--connect", nargs="+", metavar="URL", help="fly existing vehicles (one URL each)"
     )
-    r.add_argument("--cruise-alt", type=float, default=10.0, metavar="M", help="metres")
+    r.add_argument(
+        "--cruise-alt", type=float, default=10.0, metavar="M", help="flight altitude above home (m)"
+    )
     r.add_argument(
         "--bid-window", type=float, default=0.5, metavar="S", help="wall seconds per auction"
     )

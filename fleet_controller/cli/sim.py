@@ -7,6 +7,7 @@ import json
 import sys
 from typing import Any
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.core.config import PRESETS, SimConfig
 from fleet_controller.core.strategy import STRATEGY_NAMES
 from fleet_controller.sim import Simulation
@@ -152,6 +153,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``fleet sim``."""
     p = sub.add_parser(
         "sim",
+        formatter_class=DefaultsFormatter,
         help="run one trial in the fast event-driven simulator",
         description="Run one trial of the paper's experiment (default: Table 1, tau = 20 min, "
         "8 weeks, least confident) in the fast event-driven simulator.",

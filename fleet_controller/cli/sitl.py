@@ -13,6 +13,7 @@ import signal
 import sys
 from typing import Any
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import home_arg
 
 __all__ = ["build_config", "register", "run"]
@@ -32,6 +33,7 @@ def register(subparsers: Any) -> None:
     """Add the ``sitl`` sub-command to the ``fleet`` parser."""
     p = subparsers.add_parser(
         "sitl",
+        formatter_class=DefaultsFormatter,
         help="start ArduPilot or PX4 SITL copters with a ground charger, until Ctrl-C",
         description=(
             "Start N SITL instances (each in its own working directory, distinct homes a few "

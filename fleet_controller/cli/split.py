@@ -16,6 +16,7 @@ import sys
 from collections.abc import Awaitable, Callable
 from typing import Any
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import (
     add_signing_arguments,
     check_backend_tlog,
@@ -241,6 +242,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``fleet fc`` and ``fleet agent``."""
     p = sub.add_parser(
         "fc",
+        formatter_class=DefaultsFormatter,
         help="run the fulfilment centre alone, talking to its agents over MQTT",
         description="Run the FC of a split deployment: orders, queue and auctions over an "
         "MQTT broker (persistent session); with --store it resumes after a restart.",
@@ -257,6 +259,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
     a = sub.add_parser(
         "agent",
+        formatter_class=DefaultsFormatter,
         help="run one UAV's bidding agent over MQTT, flying its vehicle over MAVLink",
         description="Run the agent of UAV --uav-id on its companion computer: bids and reports "
         "over MQTT, the vehicle over MAVLink. The experiment flags must match the FC's.",
@@ -269,7 +272,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     g.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: first)")
     g.add_argument("--speedup", type=float, metavar="S", help="sim/wall, as the FC's (default 1)")
     g.add_argument("--state-dir", metavar="DIR", help="save/resume the policy here")
-    g.add_argument("--cruise-alt", type=float, default=10.0, metavar="M")
+    g.add_argument(
+        "--cruise-alt", type=float, default=10.0, metavar="M", help="flight altitude above home (m)"
+    )
     g.add_argument(
         "--tlog", metavar="FILE", help="record this agent's MAVLink traffic, both directions"
     )

@@ -7,6 +7,7 @@ import shlex
 import sys
 from typing import Any
 
+from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.sim import add_config_arguments, config_from_args
 from fleet_controller.core.config import PRESETS
 from fleet_controller.core.errors import ConfigError
@@ -89,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``fleet sweep``."""
     p = sub.add_parser(
         "sweep",
+        formatter_class=DefaultsFormatter,
         help="run a grid of trials (process pool or Dask), resumable, to Parquet",
         description="Run every combination of the grid values times --runs seeds and write "
         "one Parquet record per trial under --out. Run r uses seed = --seed + r. Rerunning "
