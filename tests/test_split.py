@@ -288,6 +288,13 @@ def check_reports(obs: Observer) -> None:
     assert all(len(u) == 1 for u in by_order.values()), by_order
 
 
+def _http_get(url: str) -> str:
+    import urllib.request
+
+    with urllib.request.urlopen(url, timeout=10) as resp:
+        return resp.read().decode()
+
+
 def fc_result(procs: Procs, name: str) -> dict[str, Any]:
     lines = (procs.workdir / f"{name}.out").read_text().strip().splitlines()
     assert lines, procs.log(name)
@@ -304,10 +311,17 @@ async def test_fc_and_agents_over_mqtt(
     mqtt_broker: Any, procs: Procs, tmp_path: Path, broker_restart: bool
 ) -> None:
     store = tmp_path / "fc.sqlite"
+    web = () if broker_restart else ("--web", "127.0.0.1:0")  # fleet fc --web, steady run
     async with emulated_fleet() as fleet, Observer(mqtt_broker.url) as obs:
         start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state")
-        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store))
+        fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store, *web))
         delivered_before = 0
+        frame: dict[str, Any] = {}
+        if web:  # the FC's live view: every UAV as the FC hears it, the run's counters
+            await procs.wait_ready("fc")
+            url = procs.log("fc").split("web view at ", 1)[1].split()[0]
+            await obs.wait_for(lambda: any(isinstance(m, Award) for m in obs.messages), "award")
+            frame = json.loads(await asyncio.to_thread(_http_get, url + "frame.json"))
         if broker_restart:
             await obs.wait_for(
                 lambda: any(r.outcome == "delivered" for r in obs.of(DeliveryReport)),
@@ -320,6 +334,10 @@ async def test_fc_and_agents_over_mqtt(
         await procs.stop_all()  # SIGTERM: each agent lands and prints its counts
     m = fc_result(procs, "fc")
     assert m["stopped_early"] is False
+    if web:
+        assert [u["id"] for u in frame["uavs"]] == list(range(UAVS)), frame
+        assert all(u["state"] != "unknown" for u in frame["uavs"]), frame
+        assert frame["counters"]["orders"] >= 1, frame
     for u in m["uavs"]:  # what each agent did is what the FC recorded
         agent = fc_result(procs, f"agent{u['uav_id']}")
         assert (agent["delivered"], agent["aborted"]) == (u["delivered"], u["aborted"])

@@ -263,6 +263,55 @@ async def test_live_frames_of_a_run_with_fake_vehicles() -> None:
     assert far > 500.0
 
 
+@pytest.mark.asyncio
+async def test_live_frames_of_an_fc_without_its_agents() -> None:
+    """``fleet fc --web``: every UAV as the FC knows it (state, SoC, the order it holds; no
+    position), the queue, and the last frame's counters equal to the FC's record."""
+    from fleet_controller.runtime.live import fleet_metrics, open_fleet
+    from fleet_controller.transports.bus import InProcessBus
+
+    sim = SimConfig(uavs=3, tau_min=3.0, xi=0.55)
+    clock = ScaledClock(1500.0)
+    soh = fleet_soh(sim)
+    cfg = LiveConfig(sim=sim, hours=1.0, speedup=1500.0)
+    source = LiveSource(title="fleet fc")
+    frames: list[dict[str, Any]] = []
+
+    async def watch() -> None:
+        while True:
+            frames.append(source.frame())
+            await asyncio.sleep(0.05)
+
+    async with AsyncExitStack() as stack:
+        bus = await stack.enter_async_context(InProcessBus())
+        vs = [
+            await stack.enter_async_context(
+                FakeVehicle(uav_id=i, clock=clock, soh=float(soh[i]), energy=sim.energy)
+            )
+            for i in range(sim.uavs)
+        ]
+        agents = open_fleet(cfg, fc=False, bus=bus, vehicles=vs, clock=clock)
+        await stack.enter_async_context(agents)
+        run = await stack.enter_async_context(
+            open_fleet(cfg, fc=True, agents=[], bus=bus, clock=clock)
+        )
+        assert not run.agents
+        source.attach(run)
+        watcher = asyncio.create_task(watch())
+        await asyncio.wait_for(run.wait(), timeout=60)
+        watcher.cancel()
+        metrics = fleet_metrics(run)
+        last = source.frame()
+        await source.close()
+    assert {k: last["counters"][k] for k in COUNTERS} == {k: metrics[k] for k in COUNTERS}
+    assert metrics["delivered"] > 0
+    assert all([u["id"] for u in f["uavs"]] == [0, 1, 2] for f in frames)
+    flying = [u for f in frames for u in f["uavs"] if u["state"] == "deliver"]
+    assert flying and all(u["order"] is not None and u["soc"] is not None for u in flying)
+    assert max(f["counters"]["in_air"] for f in frames) >= 1
+    assert all(u["lat"] is None for f in frames for u in f["uavs"])  # the FC has no positions
+
+
 def _record(tmp_path: Path) -> Path:
     """A small run record: 2 UAVs, 3 orders, one delivery, one abort."""
     home = [-35.363261, 149.16523, 584.0]
@@ -606,9 +655,16 @@ def test_replay_bad_input_exits_2(tmp_path, capsys) -> None:
     assert exc.value.code == 2 and "--speed" in capsys.readouterr().err
 
 
-def test_fleet_run_web_arguments_are_checked_before_starting(capsys) -> None:
+@pytest.mark.parametrize("command", ["run", "fc"])
+def test_web_arguments_are_checked_before_starting(command, capsys) -> None:
     from fleet_controller.cli import main
 
+    if command == "fc":  # the same checks, before the broker is dialled
+        assert main(["fc", "--mqtt", "mqtt://127.0.0.1:1/f", "--web", ":99999"]) == 2
+        assert "99999" in capsys.readouterr().err
+        assert main(["fc", "--mqtt", "mqtt://127.0.0.1:1/f", "--web-tiles", "https://x/t"]) == 2
+        assert "--web-tiles needs --web" in capsys.readouterr().err
+        return
     assert main(["run", "--web", "127.0.0.1:99999"]) == 2
     assert "99999" in capsys.readouterr().err
     assert main(["run", "--web-tiles", "https://x/{z}/{x}/{y}.png"]) == 2

@@ -20,6 +20,7 @@ from fleet_controller.cli.linkopts import (
     signing_from_args,
 )
 from fleet_controller.cli.sim import add_config_arguments, config_from_args, format_summary
+from fleet_controller.cli.webopts import add_web_arguments, check_web_arguments, web_view
 from fleet_controller.runtime.live import LIVE_DEFAULT_XI, LiveConfig, LiveRun, run_live
 
 __all__ = ["EXIT_AIRBORNE", "EXIT_STOPPED", "Progress", "print_result", "register"]
@@ -170,14 +171,8 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
         from fleet_controller.ui.geojson import GeoJsonExport
 
         geojson = GeoJsonExport(args.geojson)
-    source = view = None
-    if args.web is not None:
-        from fleet_controller.ui.web import LiveSource, WebView, parse_address
-
-        host, port = parse_address(args.web)
-        source = LiveSource(title=f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}")
-        view = await WebView(source, host=host, port=port, tiles=args.web_tiles).__aenter__()
-        print(f"fleet run: web view at {view.url}", file=sys.stderr, flush=True)
+    web = web_view(args, "run", f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}")
+    source = await web.__aenter__()
 
     def started(run: LiveRun) -> None:
         holder["run"] = run
@@ -213,11 +208,7 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
             await task
         if not args.dashboard:
             progress.end(holder.get("run"))
-        if source is not None:
-            await source.close()
-        if view is not None:
-            await view.finish()
-            await view.close()
+        await web.__aexit__(None, None, None)
         if recorder is not None:
             await recorder.close(metrics)
         if geojson is not None:
@@ -228,19 +219,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``fleet run``."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     cfg = _live_config(args)
-    if args.web is None and args.web_tiles:
-        raise ValueError("--web-tiles needs --web")
-    if args.web is not None:
-        import importlib.util
-
-        if importlib.util.find_spec("aiohttp") is None:
-            raise ValueError(
-                "--web needs aiohttp, which is not installed (pip install 'ready-bid-go[web]')"
-            )
-        from fleet_controller.ui.web import parse_address, validate_tile_url
-
-        parse_address(args.web)
-        validate_tile_url(args.web_tiles)
+    check_web_arguments(args)
     return print_result(asyncio.run(_main(cfg, args)), as_json=args.json, airborne_exit=True)
 
 
@@ -351,19 +330,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     r.add_argument("--json", action="store_true", help="print one JSON object (as fleet sim)")
     r.add_argument("--dashboard", action="store_true", help="live terminal view")
     o = p.add_argument_group("seeing it (docs/web.md)")
-    o.add_argument(
-        "--web",
-        nargs="?",
-        const="",
-        metavar="HOST:PORT",
-        help="serve a live map of the fleet (default 127.0.0.1 and a free port, printed on stderr)",
-    )
-    o.add_argument(
-        "--web-tiles",
-        metavar="URL",
-        help="XYZ tile URL template for the map, e.g. https://tile.example/{z}/{x}/{y}.png "
-        "(default: a plain metric grid, nothing loaded from the internet)",
-    )
+    add_web_arguments(o, "the fleet")
     o.add_argument(
         "--record",
         metavar="FILE.jsonl",

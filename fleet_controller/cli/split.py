@@ -24,6 +24,7 @@ from fleet_controller.cli.linkopts import (
 )
 from fleet_controller.cli.run import print_result
 from fleet_controller.cli.sim import add_config_arguments, config_from_args
+from fleet_controller.cli.webopts import add_web_arguments, check_web_arguments, web_view
 from fleet_controller.core.errors import BusError, ConfigError
 from fleet_controller.runtime.live import LIVE_DEFAULT_XI
 from fleet_controller.transports.broker import (
@@ -148,9 +149,18 @@ def run_fc_command(args: argparse.Namespace) -> int:
         orders_file=args.orders_file,
         speedup=args.speedup,
     )
-    try:
-        metrics = _with_signals(
-            lambda stop: run_fc(
+    check_web_arguments(args)
+
+    async def main(stop: asyncio.Event) -> dict[str, Any]:
+        title = f"fleet fc: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}"
+        async with web_view(args, "fc", title) as source:
+
+            def started(run: Any) -> None:
+                _ready("fc", run)
+                if source is not None:
+                    source.attach(run)
+
+            return await run_fc(
                 cfg,
                 mqtt_url=args.mqtt,
                 mqtt_password=password,
@@ -158,9 +168,11 @@ def run_fc_command(args: argparse.Namespace) -> int:
                 speedup=args.speedup,
                 client_id=args.client_id,
                 stop=stop,
-                on_start=lambda run: _ready("fc", run),
+                on_start=started,
             )
-        )
+
+    try:
+        metrics = _with_signals(main)
     except BusError as err:
         return _bus_failed("fc", err)
     return print_result(metrics, as_json=args.json)
@@ -255,6 +267,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     g.add_argument("--orders-file", metavar="FILE", help="JSON lines of extra orders (tailed)")
     g.add_argument("--bid-window", type=float, default=0.5, metavar="S", help="wall seconds")
     g.add_argument("--json", action="store_true", help="print one JSON object (as fleet run)")
+    add_web_arguments(p.add_argument_group("seeing it (docs/web.md)"), "the FC's fleet")
     p.set_defaults(func=run_fc_command)
 
     a = sub.add_parser(

@@ -141,6 +141,9 @@ _COUNTERS = (
 )
 
 
+_IN_AIR = (UavState.DELIVER, UavState.RETURN)
+
+
 def fleet_counters(run: LiveRun) -> dict[str, int]:
     """The FC's counters now, defined as in the run's ``--json`` record.
 
@@ -160,9 +163,9 @@ def fleet_counters(run: LiveRun) -> dict[str, int]:
         "aborted": fc.stats.aborted,
         "lost": fc.stats.lost,
         "pending": orders - delivered,
-        "in_air": sum(
-            1 for s in run.agents if s.agent.state in (UavState.DELIVER, UavState.RETURN)
-        ),
+        "in_air": sum(1 for s in run.agents if s.agent.state in _IN_AIR)
+        if run.agents  # else as the FC last heard (fleet fc)
+        else sum(1 for st, _ in fc.status.values() if st.state in _IN_AIR),
         "queued": len(fc.fc.queue),
         "withdrawn": len({uid for _, uid, _ in fc.stats.withdrawn}),
         "rejected": fc.stats.rejected_orders,

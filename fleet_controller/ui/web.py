@@ -209,7 +209,7 @@ class LiveSource:
         fc = run.fc
         now = min(run.sim_time_s(), cfg.horizon_s)
         homes = [s.vehicle.home for s in run.agents]
-        uavs = []
+        uavs = [] if run.agents else _uavs_seen_by_fc(run)
         for s in run.agents:
             v = s.vehicle
             p = v.position
@@ -270,6 +270,35 @@ class LiveSource:
             "queue": queue_ids[:QUEUE_SHOWN],
             "counters": fleet_counters(run),
         }
+
+
+def _uavs_seen_by_fc(run: LiveRun) -> list[dict[str, Any]]:
+    """The fleet as an FC without its agents (``fleet fc``) knows it: each UAV's latest
+    status (state, SoC, why it is unavailable) and the order it holds; no positions."""
+    fc = run.fc
+    assert fc is not None
+    held = {h.uav_id: h.order_id for h in fc.holdings.values()}
+    uavs = []
+    for uid in range(run.config.sim.uavs):
+        seen = fc.status.get(uid)
+        st = None if seen is None else seen[0]
+        uavs.append(
+            {
+                "id": uid,
+                "sysid": None,
+                "state": "unknown" if st is None else st.state.value,
+                "soc": None if st is None else _r(st.soc_percent, 1),
+                "order": held.get(uid),
+                "lat": None,
+                "lon": None,
+                "alt": None,
+                "mode": None,
+                "armed": None,
+                "link": st is not None and uid not in fc.missing,
+                "reason": None if st is None else st.reason,
+            }
+        )
+    return uavs
 
 
 # -- replay -------------------------------------------------------------------------------
