@@ -99,6 +99,36 @@ async def test_inspect_live_url(capsys) -> None:
     assert summary["systems"]["3"]["GLOBAL_POSITION_INT"]["count"] >= 3
 
 
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_two_emulators_on_one_port_are_two_vehicles_on_sysid_1(capsys) -> None:
+    """Two ``fleet emulate`` on the same ports: both send as sysid 1; the inspector says so
+    (``duplicate_sysids`` in --json, a warning on stderr), and one emulator alone is clean."""
+    port = _free_port()
+    one = mav_sim.EmulatorConfig(n_vehicles=1, port=port, speedup=10)
+    argv = ["inspect", f"udpin:127.0.0.1:{port}", "--json", "--duration", "2.5"]
+    async with mav_sim.EmulatedFleet(one):
+        assert await asyncio.to_thread(main, argv) == 0
+        alone = capsys.readouterr()
+        async with mav_sim.EmulatedFleet(one):
+            assert await asyncio.to_thread(main, argv) == 0
+    both = capsys.readouterr()
+    assert json.loads(alone.out)["duplicate_sysids"] == {} and "warning" not in alone.err
+    dup = json.loads(both.out)["duplicate_sysids"]
+    assert list(dup) == ["1"] and dup["1"].startswith("HEARTBEATs from 127.0.0.1:"), dup
+    assert "two vehicles use sysid 1" in both.err
+
+
+def test_interleaved_sequence_numbers_are_two_senders_and_loss_is_not() -> None:
+    from fleet_controller.transports.mavlink.duplicates import DuplicateWatch
+
+    lossy = DuplicateWatch()
+    assert not any(lossy.sequence(1, seq % 256) for seq in range(0, 400, 3))  # gaps of 3
+    mixed = DuplicateWatch()
+    seqs = [x for k in range(60) for x in (k % 256, (k + 128) % 256)]  # two counters
+    assert any(mixed.sequence(1, s) for s in seqs)
+
+
 # -- hand-made tlogs: names, bursts, short spans ----------------------------------------------
 
 

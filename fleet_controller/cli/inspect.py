@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
             check_mavlink(stats, source)
             if args.json:
                 print(json.dumps(stats.summary(source)))
+            _warn(stats)
             return 0
         _live(stats, source, messages, tlog)
     except NotMavlinkError as exc:
@@ -102,7 +103,13 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     check_mavlink(stats, source)
+    _warn(stats)
     return 0
+
+
+def _warn(stats: TrafficStats) -> None:
+    for text in stats.warnings():
+        print(f"fleet inspect: warning: {text}", file=sys.stderr)
 
 
 def _live(stats: TrafficStats, source: str, messages: Iterator[Any], tlog: bool) -> None:
@@ -142,7 +149,10 @@ def _table(stats: TrafficStats, source: str, now_s: float, live: bool) -> Any:
     from rich.table import Table
 
     bad = f", {stats.bad} bad frames" if stats.bad else ""
-    table = Table(title=f"MAVLink inspector: {source} ({stats.total} messages{bad})")
+    dup = "".join(
+        f"\nTWO VEHICLES USE SYSID {k}: {why}" for k, why in stats.duplicate_sysids.items()
+    )
+    table = Table(title=f"MAVLink inspector: {source} ({stats.total} messages{bad}){dup}")
     for col in ("sysid", "type", "count", "Hz", "latest"):
         table.add_column(col, justify="right" if col in ("sysid", "count", "Hz") else "left")
     for key, st in sorted(stats.by_key.items()):

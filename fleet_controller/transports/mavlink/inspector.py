@@ -30,6 +30,10 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from fleet_controller.transports.mavlink.duplicates import DuplicateWatch
+
+MAV_COMP_ID_AUTOPILOT1 = 1
+
 __all__ = [
     "BURST_S",
     "MIN_RATE_SPAN_S",
@@ -175,6 +179,9 @@ class TrafficStats:
         self.bad_bytes = 0
         self.first_s = math.nan
         self.last_s = math.nan
+        #: sysid -> why two senders seem to use it (see DuplicateWatch)
+        self.duplicate_sysids: dict[int, str] = {}
+        self._duplicates = DuplicateWatch()
 
     def accepts(self, msg: Any) -> bool:
         """True if ``msg`` passes the ``--sysid``/``--type`` filters."""
@@ -196,6 +203,7 @@ class TrafficStats:
             return False
         self.valid += 1
         self.good_bytes += len(msg.get_msgbuf() or b"") + self.framing_bytes
+        self._watch(msg, t_s)
         if not self.accepts(msg):
             return False
         key = (msg.get_srcSystem(), mtype)
@@ -220,6 +228,26 @@ class TrafficStats:
             self.first_s = t_s
         self.last_s = t_s
         return True
+
+    def _watch(self, msg: Any, t_s: float) -> None:
+        """Two senders as one sysid (its autopilot's frames only)."""
+        if msg.get_srcComponent() != MAV_COMP_ID_AUTOPILOT1:
+            return
+        sysid = msg.get_srcSystem()
+        why = self._duplicates.sequence(sysid, msg.get_seq())
+        addr = getattr(msg, "_fleet_addr", None)  # a live UDP link's sender
+        if why is None and addr is not None and msg.get_type() == "HEARTBEAT":
+            why = self._duplicates.heartbeat(sysid, addr, t_s)
+        if why is not None and sysid not in self.duplicate_sysids:
+            self.duplicate_sysids[sysid] = why
+
+    def warnings(self) -> list[str]:
+        """What a user must know about the traffic (two vehicles on one sysid)."""
+        return [
+            f"two vehicles use sysid {sysid} ({why}): their messages are mixed in this "
+            "view; give each vehicle its own system id"
+            for sysid, why in sorted(self.duplicate_sysids.items())
+        ]
 
     def verdict(self, total_bytes: int | None = None) -> str | None:
         """Why this input is not MAVLink, or None if it is.
@@ -282,6 +310,7 @@ class TrafficStats:
             "bad_frames": self.bad,
             "duration_s": round(span, 3),
             "systems": systems,
+            "duplicate_sysids": {str(k): v for k, v in sorted(self.duplicate_sysids.items())},
         }
 
 
@@ -343,6 +372,63 @@ def _check_udpin_free(source: str) -> None:
             ) from None
 
 
+class _UdpinConnection:
+    """A ``udpin:`` source read with our own socket (the subset of pymavlink's connection
+    that :func:`iter_messages` uses): every message carries its sender's address
+    (``_fleet_addr``), which pymavlink's server mode does not tell per message, so that
+    two vehicles sending as one sysid are seen."""
+
+    def __init__(self, host: str, port: int) -> None:
+        import socket
+
+        self._socket_timeout = socket.timeout
+        self.mavlink = mavutil_v2().mavlink
+        self.parser = self.mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host or "0.0.0.0", port))
+        except OSError:
+            self.sock.close()
+            raise
+        self.pending: deque[Any] = deque()
+
+    def recv_match(self, blocking: bool = True, timeout: float | None = None) -> Any:
+        deadline = time.monotonic() + (timeout or 0.0)
+        while not self.pending:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self.sock.settimeout(remaining)
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except self._socket_timeout:
+                return None
+            try:
+                msgs = self.parser.parse_buffer(data) or []
+            except Exception:  # pymavlink raises on some malformed input even when robust
+                msgs = [self.mavlink.MAVLink_bad_data(bytearray(data), "unparsable datagram")]
+            if self.parser.buf_len():  # a datagram holds whole frames: drop a torn one
+                self.parser.buf = bytearray()
+                self.parser.buf_index = 0
+                self.parser.expected_length = self.mavlink.HEADER_LEN_V1 + 2
+            for m in msgs:
+                m._fleet_addr = addr[:2]
+                self.pending.append(m)
+        return self.pending.popleft()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _udpin_address(source: str) -> tuple[str, int] | None:
+    scheme, _, rest = source.partition(":")
+    host, _, port_text = rest.rpartition(":")
+    if scheme != "udpin" or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        return None
+    return host, int(port_text)
+
+
 def _open(source: str, baud: int) -> Any:
     mavutil = mavutil_v2()
 
@@ -362,6 +448,9 @@ def _open(source: str, baud: int) -> Any:
         if is_tlog(source):  # streamed: pymavlink's mmap reader indexes (and trips on)
             return mavutil.mavlogfile(source)  # a whole non-MAVLink file when opened
         _check_udpin_free(source)
+        udpin = _udpin_address(source)
+        if udpin is not None:
+            return _UdpinConnection(*udpin)
         return mavutil.mavlink_connection(source, source_system=255, source_component=191)
     except (OSError, ValueError) as exc:
         if isinstance(exc, ValueError) and str(exc).startswith("SOURCE"):

@@ -41,7 +41,7 @@ import os
 import socket
 import struct
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import IO, Any, ClassVar
@@ -60,6 +60,7 @@ from fleet_controller.core.vehicle import (
     PositionSample,
     VehicleStatus,
 )
+from fleet_controller.transports.mavlink.duplicates import DuplicateWatch
 from fleet_controller.transports.mavlink.profiles import (
     PROFILES,
     AutopilotProfile,
@@ -404,16 +405,10 @@ class _Seen:
     addr: tuple[str, int] | None
     heartbeat: Any = None  # the latest HEARTBEAT of its autopilot component
     heartbeat_s: float = -math.inf  # when it came (monotonic)
-    # duplicate-sysid detection: heartbeat addresses and sequence-number gaps
-    hb_addrs: dict[tuple[str, int], float] = field(default_factory=dict)
-    last_seq: int | None = None
-    seq_jumps: deque[bool] = field(default_factory=lambda: deque(maxlen=_SEQ_WINDOW))
 
 
-_SEQ_WINDOW = 40  # frames looked at for interleaved sequence numbers
 _PROMPT_PERIOD_S = 0.2  # REQUEST_MESSAGE(HEARTBEAT) at most this often per unknown sysid
 MAV_COMP_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
-_SEQ_JUMP = 16  # a gap this big (mod 256) is not loss on one link
 _NEW_STREAM_WINDOW_TICKS = 60 * TICKS_PER_S  # MAVLink's rule: a new stream <= 1 min old
 
 
@@ -583,6 +578,7 @@ class MavlinkLink:
         self._seen: dict[int, _Seen] = {}
         self._new_vehicle = asyncio.Event()
         self._claimed: set[int] = set()
+        self._duplicates = DuplicateWatch()
         self._waiting = 0  # wait_sysid() calls in progress
         self._prompted: dict[int, float] = {}  # sysid -> when its HEARTBEAT was asked for
         self._handlers: dict[int, Callable[[Any], None]] = {}
@@ -830,11 +826,15 @@ class MavlinkLink:
             if seen is not None and msg.get_srcComponent() == seen.compid:
                 seen.heartbeat, seen.heartbeat_s = msg, time.monotonic()
                 if addr is not None:
-                    self._check_addresses(sysid, seen, addr, seen.heartbeat_s)
+                    why = self._duplicates.heartbeat(sysid, addr, seen.heartbeat_s)
+                    if why is not None:
+                        self._flag_duplicate(sysid, why)
         elif seen is None and self._waiting and msg.get_srcComponent() == MAV_COMP_AUTOPILOT1:
             self._prompt_heartbeat(sysid, addr)
         if seen is not None and msg.get_srcComponent() == seen.compid:
-            self._check_sequence(sysid, seen, msg.get_seq())
+            why = self._duplicates.sequence(sysid, msg.get_seq())
+            if why is not None:
+                self._flag_duplicate(sysid, why)
         handler = self._handlers.get(sysid)
         if handler is not None:
             handler(msg)
@@ -869,28 +869,6 @@ class MavlinkLink:
                 sysid,
                 why,
             )
-
-    def _check_addresses(self, sysid: int, seen: _Seen, addr: tuple[str, int], now: float) -> None:
-        """Two addresses sending this sysid's HEARTBEATs within a heartbeat timeout."""
-        horizon = now - 3.0
-        for other, t in list(seen.hb_addrs.items()):
-            if t < horizon:
-                del seen.hb_addrs[other]
-        seen.hb_addrs[addr] = now
-        if len(seen.hb_addrs) > 1:
-            addrs = ", ".join(f"{h}:{p}" for h, p in sorted(seen.hb_addrs))
-            self._flag_duplicate(sysid, f"HEARTBEATs from {addrs}")
-
-    def _check_sequence(self, sysid: int, seen: _Seen, seq: int) -> None:
-        """Interleaved sequence numbers: one sender's gaps are small (loss), two senders'
-        are random."""
-        if seen.last_seq is not None:
-            gap = (seq - seen.last_seq) % 256
-            seen.seq_jumps.append(_SEQ_JUMP <= gap <= 256 - _SEQ_JUMP)
-            window = seen.seq_jumps
-            if len(window) == window.maxlen and sum(window) > window.maxlen // 2:
-                self._flag_duplicate(sysid, "interleaved sequence numbers")
-        seen.last_seq = seq
 
     # ------------------------------------------------------------------ send
 
