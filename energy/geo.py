@@ -15,6 +15,7 @@ import math
 __all__ = [
     "EARTH_RADIUS_M",
     "LocalFrame",
+    "bearing_distance",
     "destination",
     "ground_distance_m",
     "offset_latlon",
@@ -77,3 +78,12 @@ def ground_distance_m(lat1: float, lon1: float, lat2: float, lon2: float) -> flo
     """Horizontal distance (m) in the local tangent plane at the first point."""
     north, east = LocalFrame(lat1, lon1).to_local(lat2, lon2)
     return math.hypot(north, east)
+
+
+def bearing_distance(
+    home: tuple[float, ...], lat_deg: float, lon_deg: float
+) -> tuple[float, float]:
+    """``(bearing_deg, distance_m)`` from ``home`` to a point: :func:`destination`'s inverse
+    (bearing in [0, 360), clockwise from north)."""
+    north, east = LocalFrame(home[0], home[1]).to_local(lat_deg, lon_deg)
+    return math.degrees(math.atan2(east, north)) % 360.0, math.hypot(north, east)

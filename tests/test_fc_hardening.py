@@ -608,3 +608,42 @@ def test_an_agent_that_stops_talking_mid_mission_loses_its_order_to_another_uav(
     assert rec.status is OrderStatus.DELIVERED and rec.uav_id != uid, rec.history
     assert uid in m["missing"]
     assert m["orders"] == m["delivered"] + m["pending"]
+
+
+@pytest.mark.asyncio
+async def test_an_order_may_give_its_customer_by_latitude_and_longitude(h: Harness) -> None:
+    """Issue 12.6: ``lat_deg``/``lon_deg`` instead of ``distance_m``/``bearing_deg``, placed
+    from the FC's home; refused with a reason naming the value when it cannot be placed."""
+    from fleet_controller.core.geo import destination
+
+    home = (-35.363261, 149.165230)
+    lat, lon = destination(home, 120.0, 2500.0)
+    assert await h.fc.submit({"lat_deg": lat, "lon_deg": lon, "mass_kg": 1.0}) is None
+    h.fc.home = home  # as FcService(home=...) sets it
+    oid = await h.fc.submit({"lat_deg": lat, "lon_deg": lon, "mass_kg": 1.0, "request_id": "c"})
+    assert oid is not None
+    o = h.rec(oid).order
+    assert o.distance_m == pytest.approx(2500.0, abs=1e-6)
+    assert o.bearing_deg == pytest.approx(120.0, abs=1e-9)
+    far = destination(home, 0.0, 9000.0)
+    bad = [
+        {"lat_deg": lat, "mass_kg": 1.0},  # no lon_deg
+        {"lat_deg": 91.0, "lon_deg": lon, "mass_kg": 1.0},
+        {"lat_deg": lat, "lon_deg": lon, "distance_m": 2000, "mass_kg": 1.0},
+        {"lat_deg": True, "lon_deg": lon, "mass_kg": 1.0},
+        {"lat_deg": far[0], "lon_deg": far[1], "mass_kg": 1.0},
+        {"lat_deg": lat, "lon_deg": lon, "mass_kg": 99.0},  # placed, then the mass range
+    ]
+    for order in bad:
+        assert await h.fc.submit(order) is None, order
+    await h.drain()
+    reasons = [m.reason for m in h.out if isinstance(m, OrderRejected)]
+    assert len(reasons) == 1 + len(bad)
+    assert "--home" in reasons[0]
+    assert "lon_deg must be a finite number, got None" in reasons[1]
+    assert "lat_deg=91 is outside [-90, 90]" in reasons[2]
+    assert "not both (distance_m)" in reasons[3]
+    assert "lat_deg must be a finite number, got True" in reasons[4]
+    assert "9000 m from the FC" in reasons[5]
+    assert "mass_kg=99" in reasons[6]
+    assert len(h.fc.fc.records) == 1

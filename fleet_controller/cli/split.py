@@ -20,6 +20,7 @@ from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import (
     add_signing_arguments,
     check_backend_tlog,
+    home_arg,
     signing_from_args,
 )
 from fleet_controller.cli.run import print_result
@@ -148,6 +149,7 @@ def run_fc_command(args: argparse.Namespace) -> int:
         store_path=args.store,
         orders_file=args.orders_file,
         speedup=args.speedup,
+        home=args.home,
     )
     check_web_arguments(args)
 
@@ -266,6 +268,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     g.add_argument("--store", metavar="FILE.sqlite", help="keep the orders here; resume from it")
     g.add_argument("--orders-file", metavar="FILE", help="JSON lines of extra orders (tailed)")
     g.add_argument("--bid-window", type=float, default=0.5, metavar="S", help="wall seconds")
+    g.add_argument(
+        "--home",
+        type=home_arg,
+        metavar="LAT,LON[,ALT]",
+        help="where the FC is: orders may then give their customer as lat_deg/lon_deg",
+    )
     g.add_argument("--json", action="store_true", help="print one JSON object (as fleet run)")
     add_web_arguments(p.add_argument_group("seeing it (docs/web.md)"), "the FC's fleet")
     p.set_defaults(func=run_fc_command)

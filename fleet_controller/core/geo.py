@@ -6,6 +6,6 @@ metres away is flown as ``d`` metres everywhere.
 
 from __future__ import annotations
 
-from energy.geo import destination, ground_distance_m
+from energy.geo import bearing_distance, destination, ground_distance_m
 
-__all__ = ["destination", "ground_distance_m"]
+__all__ = ["bearing_distance", "destination", "ground_distance_m"]

@@ -48,6 +48,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from enum import StrEnum
 from typing import Any, ClassVar, Final, Self
 
+from fleet_controller.core.geo import bearing_distance
 from fleet_controller.core.validation import (
     MAX_JSON_DEPTH,
     BadInput,
@@ -559,14 +560,76 @@ def parse_message(
     )
 
 
+def _placed(
+    value: Mapping[str, Any],
+    home: tuple[float, ...] | None,
+    distance_range_m: tuple[float, float] | None,
+) -> dict[str, Any] | InvalidMessage:
+    """An order given by its customer's ``lat_deg``/``lon_deg``, as ``distance_m`` and
+    ``bearing_deg`` from ``home`` (the FC); or why it cannot be placed."""
+
+    def bad(code: str, reason: str) -> InvalidMessage:
+        return InvalidMessage(
+            code=code,
+            reason=clean_text(reason, max_chars=MAX_REASON_CHARS),
+            type=OrderRequest.TYPE,
+            request_id=_found_request_id(value),
+            echo=echo_of(value),
+        )
+
+    given = [k for k in ("distance_m", "bearing_deg") if k in value]
+    if given:
+        return bad(
+            "invalid", f"give lat_deg/lon_deg or distance_m/bearing_deg, not both ({given[0]})"
+        )
+    coords = []
+    for name, limit in (("lat_deg", 90.0), ("lon_deg", 180.0)):
+        v = value.get(name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            return bad("invalid", f"{name} must be a finite number, got {short_repr(v)}")
+        if not -limit <= v <= limit:
+            return bad("out_of_range", f"{name}={v:g} is outside [{-limit:g}, {limit:g}]")
+        coords.append(float(v))
+    if home is None:
+        return bad(
+            "no_home", "lat_deg/lon_deg need the FC's position: start it with --home LAT,LON"
+        )
+    bearing, distance = bearing_distance(home, coords[0], coords[1])
+    if distance_range_m is not None and not distance_range_m[0] <= distance <= distance_range_m[1]:
+        lo, hi = distance_range_m
+        return bad(
+            "out_of_range",
+            f"lat_deg={coords[0]:g}, lon_deg={coords[1]:g} is {distance:.0f} m from the FC, "
+            f"outside the range [{lo:g}, {hi:g}] m",
+        )
+    out = {k: v for k, v in value.items() if k not in ("lat_deg", "lon_deg")}
+    return {**out, "distance_m": distance, "bearing_deg": bearing}
+
+
 def parse_order_request(
     data: Any,
     *,
     distance_range_m: tuple[float, float] | None = None,
     mass_range_kg: tuple[float, float] | None = None,
+    home: tuple[float, ...] | None = None,
 ) -> OrderRequest | InvalidMessage:
-    """:func:`parse_message` for an order, also checked against the FC's ranges (inclusive)."""
-    msg = parse_message(data, expect=OrderRequest)
+    """:func:`parse_message` for an order, also checked against the FC's ranges (inclusive).
+
+    The customer is ``distance_m``/``bearing_deg`` from the FC, or ``lat_deg``/``lon_deg``
+    (placed from ``home``, the FC's ``(lat, lon)``; without it such an order is refused).
+    """
+    value = data
+    if isinstance(data, bytes | bytearray | memoryview | str):
+        try:
+            value = loads_json(data)
+        except BadInput:
+            value = data  # parse_message says why
+    if isinstance(value, Mapping) and ("lat_deg" in value or "lon_deg" in value):
+        placed = _placed(value, home, distance_range_m)
+        if isinstance(placed, InvalidMessage):
+            return placed
+        value = placed
+    msg = parse_message(value, expect=OrderRequest)
     if isinstance(msg, InvalidMessage):
         return msg
     assert isinstance(msg, OrderRequest)

@@ -150,6 +150,9 @@ class FcService:
         Wall-clock silence after which a UAV is withdrawn from auctions.
     mass_range_kg, distance_range_m : (min, max), optional
         Submitted orders outside these (inclusive) ranges are rejected.
+    home : (lat, lon), optional
+        Where the FC is: orders that give their customer as ``lat_deg``/``lon_deg`` are
+        placed from it (without it they are rejected, ``no_home``).
     energy_params : EnergyParams
         For the missions' deadlines (:func:`~fleet_controller.core.fc.mission_bound_s`).
     mission_factor, mission_extra_s : float
@@ -170,6 +173,7 @@ class FcService:
         uav_timeout_s: float = 5.0,
         mass_range_kg: tuple[float, float] | None = None,
         distance_range_m: tuple[float, float] | None = None,
+        home: tuple[float, ...] | None = None,
         energy_params: energy.EnergyParams = energy.DEFAULT_PARAMS,
         mission_factor: float = 1.5,
         mission_extra_s: float = 300.0,
@@ -185,6 +189,7 @@ class FcService:
         self.uav_timeout_s = uav_timeout_s
         self.mass_range_kg = mass_range_kg
         self.distance_range_m = distance_range_m
+        self.home = None if home is None else (float(home[0]), float(home[1]))
         self.energy_params = energy_params
         self.mission_factor = mission_factor
         self.mission_extra_s = mission_extra_s
@@ -354,7 +359,10 @@ class FcService:
         else:
             data = request.to_dict() if isinstance(request, OrderRequest) else request
             req = parse_order_request(
-                data, distance_range_m=self.distance_range_m, mass_range_kg=self.mass_range_kg
+                data,
+                distance_range_m=self.distance_range_m,
+                mass_range_kg=self.mass_range_kg,
+                home=self.home,
             )
         if isinstance(req, InvalidMessage):
             await self._reject(req, meta)

@@ -416,6 +416,7 @@ async def _open_fleet(
                 uav_timeout_s=uav_timeout_s,
                 mass_range_kg=(sim.mass_min_kg, sim.mass_max_kg),
                 distance_range_m=(sim.distance_min_m, sim.distance_max_m),
+                home=_fc_home(config, vehicles),
                 energy_params=sim.energy,
             )
             if resumed:
@@ -540,6 +541,15 @@ async def _open_one_vehicle(
 EMULATOR_PARAMS: dict[str, tuple[tuple[str, float], ...]] = {
     "px4": (("COM_LOW_BAT_ACT", 0.0),),
 }
+
+
+def _fc_home(config: LiveConfig, vehicles: Sequence[Vehicle] | None) -> tuple[float, ...] | None:
+    """Where the FC is: ``--home``, else the first vehicle's home (the emulated fleet's, or
+    the vehicles' own with --connect), else unknown (``fleet fc`` without ``--home``)."""
+    if config.home is not None:
+        return config.home
+    home = getattr(vehicles[0], "home", None) if vehicles else None
+    return None if home is None else tuple(home)
 
 
 def home_fields(home: tuple[float, ...] | None) -> dict[str, float]:
