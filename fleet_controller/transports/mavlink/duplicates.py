@@ -31,9 +31,15 @@ class DuplicateWatch:
     def __init__(self) -> None:
         self._senders: dict[int, _Sender] = {}
 
+    def _sender(self, sysid: int) -> _Sender:
+        s = self._senders.get(sysid)
+        if s is None:  # not setdefault: that would build a _Sender per frame
+            s = self._senders[sysid] = _Sender()
+        return s
+
     def heartbeat(self, sysid: int, addr: tuple[str, int], now_s: float) -> str | None:
         """A HEARTBEAT of ``sysid``'s autopilot from ``addr`` at ``now_s`` (monotonic)."""
-        s = self._senders.setdefault(sysid, _Sender())
+        s = self._sender(sysid)
         horizon = now_s - _HEARTBEAT_TIMEOUT_S
         for other, t in list(s.addrs.items()):
             if t < horizon:
@@ -44,8 +50,8 @@ class DuplicateWatch:
         return None
 
     def sequence(self, sysid: int, seq: int) -> str | None:
-        """The sequence number of a frame of ``sysid``'s autopilot."""
-        s = self._senders.setdefault(sysid, _Sender())
+        """The sequence number of a frame of ``sysid``'s autopilot (every frame: cheap)."""
+        s = self._sender(sysid)
         why = None
         if s.last_seq is not None:
             gap = (seq - s.last_seq) % 256
