@@ -294,6 +294,7 @@ def _progress_run(sim_s: float) -> LiveRun:
     run.clock = SimpleNamespace(now=lambda: sim_s)  # type: ignore[assignment]
     run.fc = SimpleNamespace(  # type: ignore[assignment]
         fc=SimpleNamespace(records={}, queue=[]),
+        status={},  # the latest UavStatus per UAV, as FcService keeps it
         stats=SimpleNamespace(aborted=0, lost=0, withdrawn=[], rejected_orders=0),
     )
     return run
