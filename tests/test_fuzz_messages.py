@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fleet_controller.core.config import SimConfig
@@ -125,6 +125,7 @@ def test_any_json_value_as_text_and_as_a_decoded_value(value: Any) -> None:
 
 @FUZZ
 @given(st.sampled_from(sorted(SAMPLES)), st.sampled_from(FIELDS), json_values)
+@example("rejected", "request", {"": 10**24})  # found by CI: 25 digits made, not read back
 def test_every_field_of_every_type(kind: str, name: str, value: Any) -> None:
     data = dict(SAMPLES[kind])
     data[name] = value

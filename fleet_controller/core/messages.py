@@ -50,6 +50,7 @@ from typing import Any, ClassVar, Final, Self
 
 from fleet_controller.core.geo import bearing_distance
 from fleet_controller.core.validation import (
+    MAX_INT_DIGITS,
     MAX_JSON_DEPTH,
     BadInput,
     check_bool,
@@ -391,7 +392,9 @@ class OrderRejected(Message):
             raise ValueError(f"request must be an object, got {short_repr(req)}")
         try:
             value_depth(req, 3)
-            size = len(json.dumps(req, ensure_ascii=True))
+            text = json.dumps(req, ensure_ascii=True)
+            loads_json(text)  # what we send must read back (e.g. integers of <= 24 digits)
+            size = len(text)
         except (BadInput, TypeError, ValueError) as exc:
             raise ValueError(f"request must be a small flat JSON object: {exc}") from None
         if size > 4 * MAX_ECHO_BYTES:
@@ -475,7 +478,7 @@ def echo_of(data: Any, limit: int = MAX_ECHO_BYTES) -> dict[str, Any]:
                 k.encode("utf-8")
                 if isinstance(v, str):
                     v.encode("utf-8")
-                elif isinstance(v, int) and abs(v) > 10**24:
+                elif isinstance(v, int) and abs(v) >= 10**MAX_INT_DIGITS:
                     raise ValueError("long integer")
             if len(text) <= limit:
                 return dict(data)
