@@ -9,18 +9,15 @@ import sys
 from typing import Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
-from fleet_controller.cli.linkopts import add_signing_arguments, home_arg, signing_from_args
+from fleet_controller.cli.linkopts import (
+    add_signing_arguments,
+    home_arg,
+    pair_arg,
+    signing_from_args,
+)
 from mav_sim import AUTOPILOTS, EmulatedFleet, EmulatorConfig
 
 __all__ = ["build_config", "register", "run"]
-
-
-def _soh_pair(text: str) -> tuple[float, float]:
-    try:
-        low, high = (float(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--soh must be LOW,HIGH, got {text!r}") from None
-    return low, high
 
 
 def register(subparsers: Any) -> None:
@@ -48,7 +45,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--speedup", type=float, default=1.0, metavar="S", help="sim/wall ratio")
     p.add_argument("--seed", type=int, default=0, metavar="K", help="RNG seed")
     p.add_argument(
-        "--soh", type=_soh_pair, default=(0.5, 1.0), metavar="LOW,HIGH", help="SoH ~ U(LOW,HIGH)"
+        "--soh",
+        type=pair_arg("--soh"),
+        default=(0.5, 1.0),
+        metavar="LOW,HIGH",
+        help="SoH ~ U(LOW,HIGH)",
     )
     add_signing_arguments(p)
     p.add_argument("--tlog", default=None, metavar="FILE", help="write a .tlog of all traffic")

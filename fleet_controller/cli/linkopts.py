@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable
 from typing import Any
 
 __all__ = [
     "SIGNING_KEY_FILE_HELP",
     "add_signing_arguments",
     "check_backend_tlog",
+    "home_arg",
+    "pair_arg",
     "signing_from_args",
 ]
 
@@ -29,6 +32,19 @@ def home_arg(text: str) -> tuple[float, ...]:
             f"--home must be LAT,LON[,ALT_AMSL] (degrees, metres), got {text!r}"
         )
     return parts
+
+
+def pair_arg(option: str) -> Callable[[str], tuple[float, float]]:
+    """An argparse type for ``option LOW,HIGH``: two numbers, or a usage error naming it."""
+
+    def parse(text: str) -> tuple[float, float]:
+        try:
+            low, high = (float(x) for x in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option} must be LOW,HIGH, got {text!r}") from None
+        return low, high
+
+    return parse
 
 
 def check_backend_tlog(backend: str, tlog: str | None) -> None:

@@ -8,19 +8,12 @@ import sys
 from typing import Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
+from fleet_controller.cli.linkopts import pair_arg
 from fleet_controller.core.config import PRESETS, SimConfig
 from fleet_controller.core.strategy import STRATEGY_NAMES
 from fleet_controller.sim import Simulation
 
 __all__ = ["config_from_args", "register", "run"]
-
-
-def _pair(text: str) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LOW,HIGH, got {text!r}") from None
-    return lo, hi
 
 
 def add_config_arguments(p: argparse.ArgumentParser, *, horizon: bool = True) -> None:
@@ -50,9 +43,16 @@ def add_config_arguments(p: argparse.ArgumentParser, *, horizon: bool = True) ->
     d.add_argument("--delivery-radius", type=float, metavar="M", help="delivered this far out")
     d.add_argument("--soc-resolution", type=float, metavar="PCT", help="SoC rounding (0 = off)")
     d.add_argument("--initial-fit", choices=["paper", "authors"])
-    d.add_argument("--distance-range", type=_pair, metavar="LO,HI", help="order distances (m)")
-    d.add_argument("--mass-range", type=_pair, metavar="LO,HI", help="parcel masses (kg)")
-    d.add_argument("--soh", type=_pair, metavar="LO,HI", help="SoH ~ U(LO, HI)")
+    d.add_argument(
+        "--distance-range",
+        type=pair_arg("--distance-range"),
+        metavar="LO,HI",
+        help="order distances (m)",
+    )
+    d.add_argument(
+        "--mass-range", type=pair_arg("--mass-range"), metavar="LO,HI", help="parcel masses (kg)"
+    )
+    d.add_argument("--soh", type=pair_arg("--soh"), metavar="LO,HI", help="SoH ~ U(LO, HI)")
     g.add_argument(
         "--policies",
         metavar="FILE.json",

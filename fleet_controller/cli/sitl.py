@@ -14,19 +14,11 @@ import sys
 from typing import Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
-from fleet_controller.cli.linkopts import home_arg
+from fleet_controller.cli.linkopts import home_arg, pair_arg
 
 __all__ = ["build_config", "register", "run"]
 
 _STATUS_PERIOD_S = 30.0
-
-
-def _pair(text: str, what: str) -> tuple[float, float]:
-    try:
-        low, high = (float(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{what} must be LOW,HIGH, got {text!r}") from None
-    return low, high
 
 
 def register(subparsers: Any) -> None:
@@ -52,7 +44,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--spacing", type=float, default=5.0, metavar="M", help="m between homes")
     p.add_argument(
         "--soh-range",
-        type=lambda t: _pair(t, "--soh-range"),
+        type=pair_arg("--soh-range"),
         default=(0.5, 1.0),
         metavar="LOW,HIGH",
         help="hidden SoH ~ U(LOW,HIGH) from --seed (default 0.5,1)",
