@@ -32,7 +32,7 @@ from typing import Any
 
 from fleet_controller.transports.mavlink.duplicates import DuplicateWatch
 
-MAV_COMP_ID_AUTOPILOT1 = 1
+MAV_COMP_ID_AUTOPILOT1 = 1  # (the dialect loads lazily here: mavutil_v2)
 
 __all__ = [
     "BURST_S",
@@ -347,38 +347,13 @@ def parse_serial(source: str, default_baud: int = 57600) -> tuple[str, int] | No
     return None
 
 
-def _check_udpin_free(source: str) -> None:
-    """A ``udpin:`` port another process listens on is an error: pymavlink binds with
-    SO_REUSEADDR, so both would bind and the kernel would split the datagrams between
-    them (each seeing part of the traffic, at a fraction of its rate)."""
-    import socket
-
-    scheme, _, rest = source.partition(":")
-    if scheme != "udpin":
-        return
-    host, _, port_text = rest.rpartition(":")
-    try:
-        port = int(port_text)
-    except ValueError:
-        return  # pymavlink names a bad URL
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        try:
-            probe.bind((host or "0.0.0.0", port))
-        except OSError as exc:
-            raise ValueError(
-                f"SOURCE {source!r}: UDP port {port} is in use ({exc.strerror}): another "
-                "process listens there (a SITL, a ground station, another fleet inspect or "
-                "fleet run), and the two would split its traffic"
-            ) from None
-
-
 class _UdpinConnection:
     """A ``udpin:`` source read with our own socket (the subset of pymavlink's connection
     that :func:`iter_messages` uses): every message carries its sender's address
     (``_fleet_addr``), which pymavlink's server mode does not tell per message, so that
     two vehicles sending as one sysid are seen."""
 
-    def __init__(self, host: str, port: int) -> None:
+    def __init__(self, source: str, host: str, port: int) -> None:
         import socket
 
         self._socket_timeout = socket.timeout
@@ -386,11 +361,15 @@ class _UdpinConnection:
         self.parser = self.mavlink.MAVLink(None)
         self.parser.robust_parsing = True
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host or "0.0.0.0", port))
-        except OSError:
+        try:  # without SO_REUSEADDR (pymavlink sets it): a port another process listens on
+            self.sock.bind((host or "0.0.0.0", port))  # is refused, not split between us
+        except OSError as exc:
             self.sock.close()
-            raise
+            raise ValueError(
+                f"SOURCE {source!r}: UDP port {port} is in use ({exc.strerror}): another "
+                "process listens there (a SITL, a ground station, another fleet inspect or "
+                "fleet run), and the two would split its traffic"
+            ) from None
         self.pending: deque[Any] = deque()
 
     def recv_match(self, blocking: bool = True, timeout: float | None = None) -> Any:
@@ -447,10 +426,9 @@ def _open(source: str, baud: int) -> Any:
             )
         if is_tlog(source):  # streamed: pymavlink's mmap reader indexes (and trips on)
             return mavutil.mavlogfile(source)  # a whole non-MAVLink file when opened
-        _check_udpin_free(source)
         udpin = _udpin_address(source)
         if udpin is not None:
-            return _UdpinConnection(*udpin)
+            return _UdpinConnection(source, *udpin)
         return mavutil.mavlink_connection(source, source_system=255, source_component=191)
     except (OSError, ValueError) as exc:
         if isinstance(exc, ValueError) and str(exc).startswith("SOURCE"):
