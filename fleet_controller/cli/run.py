@@ -171,48 +171,47 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
         from fleet_controller.ui.geojson import GeoJsonExport
 
         geojson = GeoJsonExport(args.geojson)
-    web = web_view(args, "run", f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}")
-    source = await web.__aenter__()
+    title = f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}"
+    async with web_view(args, "run", title) as source:
 
-    def started(run: LiveRun) -> None:
-        holder["run"] = run
-        if source is not None:
-            source.attach(run)
-        if recorder is not None:
-            recorder.attach(run)
-        if geojson is not None:
-            geojson.attach(run)
+        def started(run: LiveRun) -> None:
+            holder["run"] = run
+            if source is not None:
+                source.attach(run)
+            if recorder is not None:
+                recorder.attach(run)
+            if geojson is not None:
+                geojson.attach(run)
 
-    async def show() -> None:
-        while "run" not in holder:
-            await asyncio.sleep(0.1)
-        run = holder["run"]
-        if args.dashboard:
-            from fleet_controller.ui.dashboard import live_dashboard
+        async def show() -> None:
+            while "run" not in holder:
+                await asyncio.sleep(0.1)
+            run = holder["run"]
+            if args.dashboard:
+                from fleet_controller.ui.dashboard import live_dashboard
 
-            await live_dashboard(run)
-            return
-        while True:
-            if run.fc is not None:
-                progress.show(run)
-            await asyncio.sleep(progress.period_s)
+                await live_dashboard(run)
+                return
+            while True:
+                if run.fc is not None:
+                    progress.show(run)
+                await asyncio.sleep(progress.period_s)
 
-    task = asyncio.create_task(show(), name="fleet[run].progress")
-    metrics: dict[str, Any] | None = None
-    try:
-        metrics = await run_live(cfg, stop=stop, on_start=started)
-        return metrics
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        if not args.dashboard:
-            progress.end(holder.get("run"))
-        await web.__aexit__(None, None, None)
-        if recorder is not None:
-            await recorder.close(metrics)
-        if geojson is not None:
-            await geojson.close()
+        task = asyncio.create_task(show(), name="fleet[run].progress")
+        metrics: dict[str, Any] | None = None
+        try:
+            metrics = await run_live(cfg, stop=stop, on_start=started)
+            return metrics
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            if not args.dashboard:
+                progress.end(holder.get("run"))
+            if recorder is not None:
+                await recorder.close(metrics)
+            if geojson is not None:
+                await geojson.close()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -548,8 +548,7 @@ def _fc_home(config: LiveConfig, vehicles: Sequence[Vehicle] | None) -> tuple[fl
     the vehicles' own with --connect), else unknown (``fleet fc`` without ``--home``)."""
     if config.home is not None:
         return config.home
-    home = getattr(vehicles[0], "home", None) if vehicles else None
-    return None if home is None else tuple(home)
+    return tuple(vehicles[0].home) if vehicles else None  # ready: home is known
 
 
 def home_fields(home: tuple[float, ...] | None) -> dict[str, float]:
