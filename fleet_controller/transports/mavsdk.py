@@ -274,7 +274,6 @@ class MavsdkVehicle(TelemetryState):
         self._clock = VehicleTime(speedup=network.speedup)
         self._rejected: Counter[str] = Counter()
         self._profile: AutopilotProfile | None = None
-        self._home: tuple[float, float, float] | None = None
         self._armed = False
         self._custom_mode: int | None = None
         self._system_status = 0
@@ -505,13 +504,6 @@ class MavsdkVehicle(TelemetryState):
             self._updated.set()
 
     # ------------------------------------------------------------------ Vehicle: state
-
-    @property
-    def home(self) -> tuple[float, float, float]:
-        """``(lat_deg, lon_deg, alt_amsl_m)`` of home (after :meth:`wait_ready`)."""
-        if self._home is None:
-            raise LinkError(f"sysid {self.sysid}: home position not known yet (wait_ready)")
-        return self._home
 
     @property
     def status(self) -> VehicleStatus:

@@ -18,7 +18,7 @@ from collections import deque
 from collections.abc import AsyncIterator, Coroutine
 from typing import Any, Generic, TypeVar
 
-from fleet_controller.core.errors import CommandRejected
+from fleet_controller.core.errors import CommandRejected, LinkError
 from fleet_controller.core.vehicle import BatterySample, PositionSample, VehicleStatus
 
 __all__ = [
@@ -159,6 +159,15 @@ class TelemetryState:
         self._position_out: SampleFanout[PositionSample] = SampleFanout()
         self._status_out: SampleFanout[VehicleStatus] = SampleFanout()
         self._last_status: VehicleStatus | None = None
+        self._home: tuple[float, float, float] | None = None  # set by the subclass
+
+    @property
+    def home(self) -> tuple[float, float, float]:
+        """``(lat_deg, lon_deg, alt_amsl_m)`` of home (known after ``wait_ready``)."""
+        if self._home is None:
+            who = getattr(self, "sysid", None)
+            raise LinkError(f"sysid {who}: home position not known yet (wait_ready)")
+        return self._home
 
     @property
     def battery(self) -> BatterySample | None:

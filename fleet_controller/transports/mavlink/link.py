@@ -958,7 +958,6 @@ class MavlinkVehicle(TelemetryState):
             switch_after=self.config.timeline_switch_samples,
         )
         self._rejected: Counter[str] = Counter()
-        self._home: tuple[float, float, float] | None = None
         self._armed = False
         self._custom_mode: int | None = None
         self._system_status = 0
@@ -1104,13 +1103,6 @@ class MavlinkVehicle(TelemetryState):
         if t is None:
             self._reject_sample(self._clock.rejected or "time_jump", f"{what} at {raw_ms} ms")
         return t
-
-    @property
-    def home(self) -> tuple[float, float, float]:
-        """``(lat_deg, lon_deg, alt_amsl_m)`` from HOME_POSITION (after :meth:`wait_ready`)."""
-        if self._home is None:
-            raise LinkError(f"sysid {self.sysid}: home position not known yet (wait_ready)")
-        return self._home
 
     @property
     def status(self) -> VehicleStatus:
