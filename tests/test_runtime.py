@@ -14,7 +14,7 @@ from fleet_controller.core.agent import UavState
 from fleet_controller.core.config import SimConfig
 from fleet_controller.core.messages import Award, Bid, BidKind, DeliveryReport, Message, UavStatus
 from fleet_controller.runtime import AgentService
-from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.clock import ScaledClock, VirtualClock
 from fleet_controller.runtime.live import LiveConfig, LiveRun, run_live
 from fleet_controller.sim import build_agents, fleet_soh
 from fleet_controller.testing import FakeVehicle
@@ -51,9 +51,10 @@ async def fake_run(
     bus: InProcessBus | None = None,
     prepare=None,
     on_start=None,
+    clock: ScaledClock | VirtualClock | None = None,
     **live,
 ) -> tuple[dict, list[FakeVehicle]]:
-    clock = ScaledClock(speedup)
+    clock = clock or ScaledClock(speedup)
     soh = fleet_soh(sim)
     async with AsyncExitStack() as stack:
         vs = [
@@ -85,7 +86,14 @@ async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
     """Aborts happen when the true SoC is at the threshold, not a sample later.
 
     The threshold is ``xi * SoC_takeoff`` plus the landing reserve (a few seconds of flight).
+    On the virtual clock: the latency measured is the design's, not a busy machine's (on a
+    real clock at 600x a 16 ms stall under CI load made one abort 1.1 % late).
     """
+    clock = VirtualClock(600.0)  # its own event loop, so in a thread of its own
+    await asyncio.to_thread(clock.run, _aborts_at_the_right_soc(clock))
+
+
+async def _aborts_at_the_right_soc(clock: VirtualClock) -> None:
     sim = SimConfig(uavs=5, tau_min=6.0, seed=3, xi=0.55)
     bus = TapBus()
     holder: dict[str, LiveRun] = {}
@@ -110,7 +118,7 @@ async def test_fleet_delivers_and_aborts_at_the_right_soc() -> None:
     # 600x: at higher speedups a few ms of event-loop latency on a busy machine are many sim
     # seconds of hovering, more than a low-SoC flight's margin.
     m, vs = await fake_run(
-        sim, hours=2.0, speedup=600.0, bus=bus, on_start=lambda r: holder.update(run=r)
+        sim, hours=2.0, bus=bus, on_start=lambda r: holder.update(run=r), clock=clock
     )
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
