@@ -7,7 +7,7 @@ The public API, by layer (see the README's architecture section)::
                         DeliveryReport, UavStatus, OrderRequest, OrderRejected), the errors
     fast simulator      Simulation, SimResult, run_trial
     runtime (asyncio)   FcService, AgentService, LiveConfig, run_live, ScaledClock,
-                        VirtualClock, Clock
+                        ClockView, VirtualClock, Clock
     transports          InProcessBus, MqttBus, MavlinkLink, MavlinkVehicle, OrderStore
     testing             fleet_controller.testing (fakes and conformance suites)
 
@@ -60,6 +60,7 @@ _EXPORTS: dict[str, str] = {
     "LiveConfig": "fleet_controller.runtime.live",
     "run_live": "fleet_controller.runtime.live",
     "Clock": "fleet_controller.runtime.clock",
+    "ClockView": "fleet_controller.runtime.clock",
     "ScaledClock": "fleet_controller.runtime.clock",
     "VirtualClock": "fleet_controller.runtime.clock",
     # transports
@@ -77,6 +78,7 @@ __all__ = [
     "BidKind",
     "BusError",
     "Clock",
+    "ClockView",
     "CommandRejected",
     "ConfigError",
     "DeliveryReport",
@@ -141,7 +143,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time names load on first
     from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
     from fleet_controller.core.vehicle import LandedState, Vehicle
     from fleet_controller.runtime import AgentService, FcService
-    from fleet_controller.runtime.clock import Clock, ScaledClock, VirtualClock
+    from fleet_controller.runtime.clock import Clock, ClockView, ScaledClock, VirtualClock
     from fleet_controller.runtime.live import LiveConfig, run_live
     from fleet_controller.sim import SimResult, Simulation, run_trial
     from fleet_controller.transports.bus import InProcessBus

@@ -82,19 +82,22 @@ class _OwnClock:
 
 
 class _Clock:
-    """The fleet's view of time: sim seconds from ``clock``, wall seconds (monotonic)."""
+    """The fleet's view of time: sim seconds from ``clock``, wall seconds from the event
+    loop the fleet runs in (``time.monotonic`` for asyncio's loops; a virtual-time loop's
+    own time, so that telemetry rates follow it too)."""
 
-    __slots__ = ("clock",)
+    __slots__ = ("clock", "loop")
 
     def __init__(self, clock: SimClock) -> None:
         self.clock = clock
+        self.loop: asyncio.AbstractEventLoop | None = None
 
     @property
     def speedup(self) -> float:
         return float(self.clock.speedup)
 
     def wall_s(self) -> float:
-        return time.monotonic()
+        return time.monotonic() if self.loop is None else self.loop.time()
 
     def sim_s(self) -> float:
         return float(self.clock.now())
@@ -118,7 +121,8 @@ class EmulatedFleet:
     clock : SimClock or None
         Where sim time comes from (``now()``, ``speedup``), e.g. the controller's clock so
         that both agree on "now"; default: the fleet's own clock, ``config.speedup`` x the
-        wall time since the fleet was made. Telemetry rates stay wall clock either way.
+        wall time since the fleet was made. Telemetry rates follow the event loop's time
+        (wall time, or a test loop's virtual time).
     """
 
     def __init__(self, config: EmulatorConfig, *, clock: SimClock | None = None) -> None:
@@ -197,6 +201,7 @@ class EmulatedFleet:
     async def __aenter__(self) -> EmulatedFleet:
         c = self.config
         loop = asyncio.get_running_loop()
+        self._clock.loop = loop
         if c.tlog_path is not None:
             self._tlog = Tlog(c.tlog_path)
         try:
@@ -275,6 +280,7 @@ class EmulatedFleet:
                     on_message=self._on_message,
                     signing_key=c.signing_key,
                     tlog=self._tlog,
+                    wall_time_s=loop.time,
                 )
                 await loop.create_datagram_endpoint(lambda link=link: link, local_addr=(c.host, 0))
                 self.links.append(link)

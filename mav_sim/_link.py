@@ -181,6 +181,9 @@ class Link(asyncio.DatagramProtocol):
         and RADIO_STATUS) and counted in :attr:`rejected_unsigned`.
     tlog : Tlog or None
         Tap for every frame sent and received.
+    wall_time_s : callable, default ``time.monotonic``
+        Wall seconds, for forgetting remotes not heard for a while (the fleet gives its
+        event loop's time).
     """
 
     def __init__(
@@ -190,8 +193,10 @@ class Link(asyncio.DatagramProtocol):
         on_message: Callable[[Link, Any, tuple[str, int]], None],
         signing_key: bytes | None = None,
         tlog: Tlog | None = None,
+        wall_time_s: Callable[[], float] = time.monotonic,
     ) -> None:
         self.remote = remote
+        self._wall = wall_time_s
         self._on_message = on_message
         self._tlog = tlog
         self.transport: asyncio.DatagramTransport | None = None
@@ -212,7 +217,7 @@ class Link(asyncio.DatagramProtocol):
         self.transport = cast(asyncio.DatagramTransport, transport)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        now = time.monotonic()
+        now = self._wall()
         self._remotes[addr] = now
         for frame in split_frames(data):
             try:
@@ -255,7 +260,7 @@ class Link(asyncio.DatagramProtocol):
             return
         t.sendto(buf, self.remote)
         if self._remotes:
-            now = time.monotonic()
+            now = self._wall()
             for addr, seen in list(self._remotes.items()):
                 if now - seen > REMOTE_TTL_S:
                     del self._remotes[addr]

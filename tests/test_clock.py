@@ -9,7 +9,7 @@ from contextlib import AsyncExitStack
 import pytest
 
 from fleet_controller.core.config import SimConfig
-from fleet_controller.runtime.clock import ScaledClock, VirtualClock
+from fleet_controller.runtime.clock import ClockView, ScaledClock, VirtualClock
 from fleet_controller.runtime.live import LiveConfig, run_live
 from fleet_controller.sim import fleet_soh
 from fleet_controller.testing import FakeVehicle, check_clock
@@ -24,11 +24,53 @@ from fleet_controller.testing import FakeVehicle, check_clock
         lambda: VirtualClock(),
         lambda: VirtualClock(300.0),
         lambda: VirtualClock(10.0, autojump_threshold_s=0.001),
+        lambda: ScaledClock(200.0).since(-50.0),
+        lambda: ScaledClock(3.0, offset_s=7.0).since(1e6).since(-2.5),
     ],
-    ids=["scaled-1", "scaled-1000", "scaled-unix-offset", "virtual-1", "virtual-300", "virtual-io"],
+    ids=[
+        "scaled-1",
+        "scaled-1000",
+        "scaled-unix-offset",
+        "virtual-1",
+        "virtual-300",
+        "virtual-io",
+        "view",
+        "view-of-view",
+    ],
 )
 def test_every_clock_passes_the_conformance_suite(make) -> None:
     check_clock(make)
+
+
+def test_a_view_of_a_virtual_clock_passes_the_suite_on_its_loop() -> None:
+    clocks: dict[int, VirtualClock] = {}
+
+    def make() -> ClockView:
+        base = VirtualClock(300.0)
+        view = base.since(120.0)
+        clocks[id(view)] = base
+        return view
+
+    check_clock(make, run=lambda view: clocks[id(view)].run)
+
+
+def test_a_view_is_the_same_clock_read_from_another_epoch() -> None:
+    t = [100.0]
+    base = ScaledClock(10.0, origin=100.0, time_fn=lambda: t[0])
+    view = base.since(40.0)
+    assert (base.now(), view.now()) == (0.0, -40.0)
+    t[0] = 110.0  # ten wall seconds
+    assert (base.now(), view.now()) == (100.0, 60.0)
+    assert view.speedup == base.speedup and view.time_fn is base.time_fn
+    assert view.wall_delay(70.0) == pytest.approx(1.0)
+    view.shift(5.0)  # moves the base: one clock, not a copy
+    assert (base.now(), view.now()) == (105.0, 65.0)
+    view.offset_s += 5.0  # as the split agent's clock sync does
+    assert (base.now(), view.now()) == (110.0, 70.0)
+    assert view.since(70.0).now() == 0.0
+    for bad in (float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="epoch_s"):
+            base.since(bad)  # type: ignore[arg-type]
 
 
 class _EarlyClock(ScaledClock):

@@ -177,6 +177,28 @@ async def test_home_places_the_fc_and_the_emulated_vehicles() -> None:
 
 
 @pytest.mark.asyncio
+async def test_the_embedded_emulator_and_the_controller_run_on_one_clock() -> None:
+    """The vehicles boot on the run's clock; the controller reads it from the instant
+    they were ready, so vehicle time minus controller time is that instant, always."""
+    from fleet_controller.runtime.clock import ClockView
+    from fleet_controller.runtime.fleet import open_fleet
+
+    cfg = LiveConfig(sim=SimConfig(uavs=2, tau_min=30.0, seed=1), hours=0.05, speedup=100.0)
+    async with open_fleet(cfg) as run:
+        assert isinstance(run.clock, ClockView) and run.emulator is not None
+        assert run.clock.epoch_s > 0  # the vehicles booted on it before the FC started
+        gaps = []
+        for _ in range(3):
+            gaps.append(run.emulator.sim_time_s() - run.clock.now())
+            await asyncio.sleep(0.1)
+        assert gaps == pytest.approx([run.clock.epoch_s] * 3, abs=0.05)
+        run.clock.shift(30.0)  # one clock: moving it moves the vehicles' time too
+        assert run.emulator.sim_time_s() - run.clock.now() == pytest.approx(
+            run.clock.epoch_s, abs=0.05
+        )
+
+
+@pytest.mark.asyncio
 async def test_geojson_export_of_a_run(tmp_path) -> None:
     from fleet_controller.core.geo import ground_distance_m
     from fleet_controller.ui.geojson import GeoJsonExport

@@ -18,7 +18,8 @@ import mav_sim
 ROOT = Path(__file__).resolve().parents[1]
 
 FLEET_CONTROLLER = [
-    "AgentService", "Award", "Bid", "BidKind", "BusError", "Clock", "CommandRejected",
+    "AgentService", "Award", "Bid", "BidKind", "BusError", "Clock", "ClockView",
+    "CommandRejected",
     "ConfigError", "DeliveryReport", "FcService", "FleetError", "FulfilmentCentre",
     "InProcessBus", "InvalidTransition", "LandedState", "LinearSvmPolicy", "LinkError",
     "LinkTimeout", "LiveConfig", "MavlinkLink", "MavlinkVehicle", "MqttBus", "NotFittedError",

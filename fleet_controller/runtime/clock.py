@@ -4,8 +4,10 @@ Implementations (each passes :func:`fleet_controller.testing.check_clock`):
 
 - :class:`ScaledClock`: sim time runs ``speedup`` times faster than a wall clock
   (``time.monotonic`` in one process, ``time.time`` for clocks shared across processes).
-  ``fleet run`` gives the same instance to the controller and the embedded emulator, so
-  vehicles and controller agree on "now".
+  ``fleet run`` runs the embedded emulator on one ScaledClock from before the vehicles
+  boot, and the controller on :meth:`ScaledClock.since` of it: the same clock, read from
+  the instant the fleet was ready (as a real autopilot's boot time differs from a ground
+  station's), so vehicles and controller never drift apart.
 - :class:`VirtualClock`: for tests, like trio's ``MockClock`` with autojump: an event loop
   whose time is virtual and jumps straight to the next timer whenever every task is
   waiting, so an hour of sim time with in-memory vehicles and bus runs in milliseconds,
@@ -27,7 +29,7 @@ import time
 from collections.abc import Callable, Coroutine
 from typing import Any, Protocol, TypeVar
 
-__all__ = ["Clock", "ScaledClock", "VirtualClock"]
+__all__ = ["Clock", "ClockView", "ScaledClock", "VirtualClock"]
 
 T = TypeVar("T")
 
@@ -105,6 +107,73 @@ class ScaledClock:
             if delay <= 0.0:
                 return
             await asyncio.sleep(delay)
+
+    def since(self, epoch_s: float) -> ClockView:
+        """This clock read from sim time ``epoch_s``: its ``now()`` is ``self.now() - epoch_s``.
+
+        A view, not a copy: it has no time of its own, so :meth:`shift` or ``offset_s`` of
+        either moves both.
+        """
+        return ClockView(self, epoch_s)
+
+
+class ClockView:
+    """A :class:`ScaledClock` seen from another epoch (see :meth:`ScaledClock.since`).
+
+    ``now()`` is ``base.now() - epoch_s``; speedup, wall time and shifts are the base's.
+    """
+
+    __slots__ = ("base", "epoch_s")
+
+    def __init__(self, base: ScaledClock, epoch_s: float) -> None:
+        if isinstance(epoch_s, bool) or not isinstance(epoch_s, int | float):
+            raise ValueError(f"epoch_s must be a finite number, got {epoch_s!r}")
+        if not math.isfinite(epoch_s):
+            raise ValueError(f"epoch_s must be a finite number, got {epoch_s!r}")
+        self.base = base
+        self.epoch_s = float(epoch_s)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.base!r}, epoch_s={self.epoch_s:.1f})"
+
+    @property
+    def speedup(self) -> float:
+        """Sim seconds per wall second: the base's."""
+        return self.base.speedup
+
+    @property
+    def time_fn(self) -> Callable[[], float]:
+        """The base's wall clock."""
+        return self.base.time_fn
+
+    @property
+    def offset_s(self) -> float:
+        """Sim time of this view at the base's origin."""
+        return self.base.offset_s - self.epoch_s
+
+    @offset_s.setter
+    def offset_s(self, value: float) -> None:
+        self.base.offset_s = float(value) + self.epoch_s
+
+    def now(self) -> float:
+        """Sim seconds since the epoch."""
+        return self.base.now() - self.epoch_s
+
+    def wall_delay(self, t_s: float) -> float:
+        """Wall seconds until this view's sim time ``t_s`` (0 if passed)."""
+        return self.base.wall_delay(t_s + self.epoch_s)
+
+    def shift(self, delta_s: float) -> None:
+        """Move sim time by ``delta_s``: the base's, so every view of it moves."""
+        self.base.shift(delta_s)
+
+    def since(self, epoch_s: float) -> ClockView:
+        """This view read from its own sim time ``epoch_s``."""
+        return ClockView(self.base, self.epoch_s + float(epoch_s))
+
+    async def sleep_until(self, t_s: float) -> None:
+        """Sleep until this view's sim time ``t_s``."""
+        await self.base.sleep_until(t_s + self.epoch_s)
 
 
 class _AutojumpSelector(selectors.DefaultSelector):

@@ -44,7 +44,7 @@ from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedu
 from fleet_controller.core.validation import check_number
 from fleet_controller.core.vehicle import LandedState, Vehicle
 from fleet_controller.runtime.agent_service import AgentService
-from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fc_service import FcService
 from fleet_controller.transports.broker import agent_username, fc_username
 from fleet_controller.transports.bus import Bus, InProcessBus
@@ -224,7 +224,7 @@ class LiveRun:
     """What a run is made of (the dashboard reads it while it runs)."""
 
     config: LiveConfig
-    clock: ScaledClock | None = None
+    clock: ScaledClock | ClockView | None = None
     fc: FcService | None = None
     agents: list[AgentService] = field(default_factory=list)
     emulator: Any = None
@@ -279,7 +279,7 @@ async def open_fleet(
     vehicles: Sequence[Vehicle] | None = None,
     mavlink_url: str | None = None,
     sysid: int | None = None,
-    clock: ScaledClock | None = None,
+    clock: ScaledClock | ClockView | None = None,
     speedup: float | None = None,
     uav_timeout_s: float = 5.0,
     agent_class: Callable[..., AgentService] = AgentService,
@@ -350,7 +350,7 @@ async def _open_fleet(
     vehicles: Sequence[Vehicle] | None,
     mavlink_url: str | None,
     sysid: int | None,
-    clock: ScaledClock | None,
+    clock: ScaledClock | ClockView | None,
     speedup: float | None,
     uav_timeout_s: float,
     agent_class: Callable[..., AgentService],
@@ -382,10 +382,20 @@ async def _open_fleet(
         if ids and vehicles is None:
             if mavlink_url is not None:
                 vehicles = [await _open_one_vehicle(stack, config, mavlink_url, sysid, ids)]
-            else:
-                every = await _open_vehicles(stack, config, soh, run)
+            elif config.connect or mqtt_url is not None:
+                # Over MQTT the clock follows the FC's (it shifts): an embedded emulator
+                # keeps its own, as separate vehicles would.
+                every = await _open_vehicles(stack, config, soh, run, None)
                 vehicles = [every[i] for i in ids]
-        run.clock = clock = clock or ScaledClock(config.speedup)  # after the vehicles are up
+            else:  # the embedded emulator: vehicles and controller on one clock
+                base = clock or ScaledClock(config.speedup)
+                every = await _open_vehicles(stack, config, soh, run, base)
+                vehicles = [every[i] for i in ids]
+                # The controller's sim time starts when the vehicles are ready (they booted
+                # on the same clock before it): the schedule and horizon start there.
+                clock = base.since(base.now())
+        # else: after the vehicles are up
+        run.clock = clock = clock or ScaledClock(config.speedup)
         if bus is None:
             if mqtt_url is None:
                 bus = await stack.enter_async_context(InProcessBus())
@@ -562,9 +572,14 @@ def home_fields(home: tuple[float, ...] | None) -> dict[str, float]:
 
 
 async def _open_vehicles(
-    stack: AsyncExitStack, config: LiveConfig, soh: Any, run: LiveRun
+    stack: AsyncExitStack,
+    config: LiveConfig,
+    soh: Any,
+    run: LiveRun,
+    clock: ScaledClock | ClockView | None,
 ) -> list[Vehicle]:
-    """The embedded emulator's vehicles, or those at ``config.connect``, entered and ready."""
+    """The embedded emulator's vehicles (on ``clock``), or those at ``config.connect``,
+    entered and ready."""
     from fleet_controller.transports.mavlink import MavlinkLink
 
     sim = config.sim
@@ -591,7 +606,7 @@ async def _open_vehicles(
             params=EMULATOR_PARAMS.get(config.autopilot, ()),
             **home_fields(config.home),
         )
-        run.emulator = await stack.enter_async_context(mav_sim.EmulatedFleet(emu))
+        run.emulator = await stack.enter_async_context(mav_sim.EmulatedFleet(emu, clock=clock))
         urls = [e.pymavlink_url for e in run.emulator.endpoints]
     shared = len(urls) == 1 and sim.uavs > 1
     if config.vehicle_backend == "mavsdk":

@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from fleet_controller.core.vehicle import Vehicle
-from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fleet import (
     LIVE_DEFAULT_XI,
     LiveConfig,
@@ -35,7 +35,7 @@ async def run_live(
     on_start: Callable[[LiveRun], None] | None = None,
     bus: Bus | None = None,
     vehicles: Sequence[Vehicle] | None = None,
-    clock: ScaledClock | None = None,
+    clock: ScaledClock | ClockView | None = None,
 ) -> dict[str, Any]:
     """Run the FC and the agents until the horizon (or ``stop``); return the metrics record.
 

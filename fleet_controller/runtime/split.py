@@ -41,7 +41,7 @@ from fleet_controller.core.config import SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.messages import DeliveryReport, TaskAnnouncement, UavState
 from fleet_controller.runtime import AgentService
-from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fleet import (
     LiveConfig,
     LiveRun,
@@ -116,7 +116,9 @@ class SplitAgentService(AgentService):
 
     def sync_clock(self, fc_time_s: float) -> None:
         """Align the clock with an FC sim time seen now (only while waiting at the FC)."""
-        if self.agent.state is not UavState.WAIT or not isinstance(self.clock, ScaledClock):
+        if self.agent.state is not UavState.WAIT:
+            return
+        if not isinstance(self.clock, ScaledClock | ClockView):
             return
         delta = fc_time_s - self.clock.now()
         if self.synced and -self.resync_wall_s * self.clock.speedup < delta <= 0:
@@ -129,7 +131,7 @@ class SplitAgentService(AgentService):
         """A restarted agent resumes its mission on the clock it flew it by (it cannot sync
         with the FC before the mission is over): the journal's sim time, moved on by the
         wall time since, at our speedup."""
-        if self.synced or not isinstance(self.clock, ScaledClock):
+        if self.synced or not isinstance(self.clock, ScaledClock | ClockView):
             return
         then = journal["sim_s"] + (time.time() - journal["wall_s"]) * self.clock.speedup
         delta = then - self.clock.now()
