@@ -21,6 +21,7 @@ from fleet_controller.cli.linkopts import (
 )
 from fleet_controller.cli.sim import add_config_arguments, config_from_args, format_summary
 from fleet_controller.cli.webopts import add_web_arguments, check_web_arguments, web_view
+from fleet_controller.core.errors import ConfigError
 from fleet_controller.runtime.live import LIVE_DEFAULT_XI, LiveConfig, LiveRun, run_live
 
 __all__ = ["EXIT_AIRBORNE", "EXIT_STOPPED", "Progress", "print_result", "register"]
@@ -79,6 +80,11 @@ def _duration(s: float) -> str:
     return f"{s // 3600} h {s // 60 % 60:02d} min"
 
 
+def _has_fc(run: Any) -> bool:
+    """A run with an FC here, or a region (its FCs)."""
+    return bool(getattr(run, "runs", None)) or getattr(run, "fc", None) is not None
+
+
 class Progress:
     """The progress of a run on stderr: in place with an ETA on a terminal, else lines.
 
@@ -121,8 +127,10 @@ class Progress:
         """The progress line of ``run`` now."""
         from fleet_controller.ui.dashboard import fleet_counters
 
-        now = min(run.sim_time_s(), self.horizon_s)
-        c = fleet_counters(run)
+        runs = getattr(run, "runs", [run])  # a region: its FCs together
+        now = min(min(r.sim_time_s() for r in runs), self.horizon_s)
+        counts = [fleet_counters(r) for r in runs]
+        c = {k: sum(x[k] for x in counts) for k in counts[0]}
         eta = self.eta_s(now, wall_s)
         pct = 100.0 * now / self.horizon_s if self.horizon_s > 0 else 100.0
         text = (
@@ -146,7 +154,7 @@ class Progress:
 
     def end(self, run: LiveRun | None) -> None:
         """The last state; on a terminal, end the redrawn line."""
-        if run is not None and run.fc is not None:
+        if _has_fc(run):
             self.show(run)
         if self.tty and self._drawn:
             self.stream.write("\n")
@@ -193,14 +201,17 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
                 await live_dashboard(run)
                 return
             while True:
-                if run.fc is not None:
+                if _has_fc(run):
                     progress.show(run)
                 await asyncio.sleep(progress.period_s)
 
         task = asyncio.create_task(show(), name="fleet[run].progress")
         metrics: dict[str, Any] | None = None
         try:
-            metrics = await run_live(cfg, stop=stop, on_start=started)
+            if cfg.sim.fcs is not None:
+                metrics = await _run_region(cfg, stop, holder)
+            else:
+                metrics = await run_live(cfg, stop=stop, on_start=started)
             return metrics
         finally:
             task.cancel()
@@ -214,11 +225,32 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
                 await geojson.close()
 
 
+async def _run_region(
+    cfg: LiveConfig, stop: asyncio.Event, holder: dict[str, Any]
+) -> dict[str, Any]:
+    """Several FCs (``--fcs``): one fleet each, on one clock; the region's record."""
+    from fleet_controller.runtime.region import open_region, region_metrics
+
+    async with open_region(cfg) as region:
+        holder["run"] = region
+        await region.wait(stop)
+    return region_metrics(region)
+
+
+def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
+    if cfg.sim.fcs is None:
+        return
+    for flag in ("web", "dashboard", "record", "geojson"):
+        if getattr(args, flag, None):
+            raise ConfigError(f"--{flag} shows one FC; it is not supported with --fcs yet")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``fleet run``."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     cfg = _live_config(args)
     check_web_arguments(args)
+    _check_region_arguments(args, cfg)
     return print_result(asyncio.run(_main(cfg, args)), as_json=args.json, airborne_exit=True)
 
 

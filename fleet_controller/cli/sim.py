@@ -9,7 +9,7 @@ from typing import Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import pair_arg
-from fleet_controller.core.config import PRESETS, SimConfig
+from fleet_controller.core.config import PRESETS, ROUTINGS, SimConfig
 from fleet_controller.core.strategy import STRATEGY_NAMES
 from fleet_controller.sim import Simulation
 
@@ -58,6 +58,20 @@ def add_config_arguments(p: argparse.ArgumentParser, *, horizon: bool = True) ->
         metavar="FILE.json",
         help="start from a fleet-policy file (its SoH and learned policies)",
     )
+    r = p.add_argument_group("several fulfilment centres (beyond the paper)")
+    r.add_argument(
+        "--fcs",
+        type=int,
+        metavar="N",
+        help="N FCs on a square grid, each with --uavs UAVs and its own orders every --tau "
+        "(default: one FC, the paper; a TOML file may list positions: fcs = [[E, N], ...])",
+    )
+    r.add_argument(
+        "--fc-spacing", type=float, metavar="M", help="grid spacing (default: the longest order)"
+    )
+    r.add_argument(
+        "--routing", choices=list(ROUTINGS), help="which FC takes an order (default: nearest)"
+    )
 
 
 _FLAG_FIELDS = {
@@ -73,6 +87,9 @@ _FLAG_FIELDS = {
     "soc_resolution": "soc_resolution_percent",
     "initial_fit": "initial_fit",
     "policies": "policies",
+    "fcs": "fcs",
+    "fc_spacing": "fc_spacing_m",
+    "routing": "routing",
 }
 
 
@@ -101,6 +118,11 @@ def _span(hours: float) -> str:
     return f"{hours / 24:.4g} days" if hours >= 48 else f"{hours:.3g} h"
 
 
+def _fleet(c: dict[str, Any]) -> str:
+    fcs = c.get("fcs")
+    return f"{len(fcs)} FCs x {c['uavs']} UAVs" if fcs else f"{c['uavs']} UAVs"
+
+
 def format_summary(m: dict[str, Any]) -> str:
     """A readable table of one run's metrics."""
     c = m["config"]
@@ -109,7 +131,7 @@ def format_summary(m: dict[str, Any]) -> str:
         return "-" if v is None else format(v, fmt)
 
     lines = [
-        f"strategy {c['strategy']}  tau {c['tau_min']:g} min  {c['uavs']} UAVs  "
+        f"strategy {c['strategy']}  tau {c['tau_min']:g} min  {_fleet(c)}  "
         f"{_span(m['sim_hours'])}  seed {c['seed']}  preset {c['preset']}",
         "",
         f"  {'orders':<28}{m['orders']:>10}",
@@ -127,6 +149,19 @@ def format_summary(m: dict[str, Any]) -> str:
     acc = m.get("decision_accuracy_by_week")
     if acc:
         lines.append("  decision accuracy       " + "".join(f"{v:>8.3f}" for v in acc))
+    if m.get("fcs"):
+        lines += [
+            "",
+            f"  {len(m['fcs'])} FCs, routing {c['routing']}",
+            f"  {'FC':>4} {'east m':>8} {'north m':>8} {'UAVs':>5} {'orders':>7} "
+            f"{'delivered':>9} {'aborted':>8} {'pending':>8} {'median min':>10}",
+        ]
+        lines += [
+            f"  {f['fc']:>4} {f['east_m']:>8.0f} {f['north_m']:>8.0f} {f['uavs']:>5} "
+            f"{f['orders']:>7} {f['delivered']:>9} {f['aborted']:>8} {f['pending']:>8} "
+            f"{num(f['delivery_time_median_min']):>10}"
+            for f in m["fcs"]
+        ]
     lines += ["", f"  wall time {m['wall_s']:.2f} s"]
     return "\n".join(lines)
 
@@ -134,7 +169,17 @@ def format_summary(m: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``fleet sim``."""
     cfg = config_from_args(args)
-    result = Simulation(cfg, skip_idle=not args.reference, record_events=bool(args.events)).run()
+    if cfg.fcs is not None:
+        from fleet_controller.core.errors import ConfigError
+        from fleet_controller.sim.region import run_region
+
+        if cfg.n_fcs > 1 and (args.events or args.export_policies):
+            raise ConfigError("--events and --export-policies take one FC, not --fcs > 1")
+        result = run_region(cfg, skip_idle=not args.reference, record_events=bool(args.events))
+    else:
+        result = Simulation(
+            cfg, skip_idle=not args.reference, record_events=bool(args.events)
+        ).run()
     if args.events:
         from fleet_controller.experiments.run_report import write_sim_record
 

@@ -28,7 +28,7 @@ from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.policy import PAPER_MEAN, PAPER_SCALE
 from fleet_controller.core.strategy import Strategy
 
-__all__ = ["PRESETS", "SimConfig"]
+__all__ = ["PRESETS", "ROUTINGS", "SimConfig", "fc_grid"]
 
 WEEK_S = 7 * 24 * 3600.0
 
@@ -61,6 +61,44 @@ def _num(
         raise ConfigError(f"{name} must be {'<' if hi_open else '<='} {hi:g}, got {v!r}")
 
 
+#: How orders are handed to fulfilment centres (:mod:`fleet_controller.sim.region`).
+ROUTINGS = ("nearest",)
+
+
+def fc_grid(n: int, spacing_m: float) -> tuple[tuple[float, float], ...]:
+    """``n`` FC positions ``(east_m, north_m)`` on a square grid ``spacing_m`` apart,
+    centred on the origin, filled row by row from the south-west (1: the origin)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"fcs must be a whole number >= 1, got {n!r}")
+    _num("fc_spacing_m", spacing_m, lo=0, lo_open=True)
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    return tuple(
+        (
+            (k % cols - (cols - 1) / 2) * float(spacing_m),
+            (k // cols - (rows - 1) / 2) * float(spacing_m),
+        )
+        for k in range(n)
+    )
+
+
+def _check_fcs(fcs: Any) -> tuple[tuple[float, float], ...]:
+    if isinstance(fcs, str | bytes) or not hasattr(fcs, "__iter__"):
+        raise ConfigError(f"fcs must list (east_m, north_m) positions, got {fcs!r}")
+    out: list[tuple[float, float]] = []
+    for p in fcs:
+        if isinstance(p, str | bytes) or not hasattr(p, "__len__") or len(p) != 2:
+            raise ConfigError(f"each of fcs must be (east_m, north_m), got {p!r}")
+        for x in p:
+            _num("fcs position", x)
+        out.append((float(p[0]), float(p[1])))
+    if not out:
+        raise ConfigError("fcs must list at least one position, got []")
+    if len(set(out)) != len(out):
+        raise ConfigError(f"fcs lists a position twice: {out!r}")
+    return tuple(out)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SimConfig:
     """Everything that defines one trial. Validated when built; errors name the value.
@@ -69,6 +107,11 @@ class SimConfig:
     horizon is ``weeks`` (fractions allowed, e.g. ``weeks=1/7`` for a day). ``policies``
     names a fleet-policy file written by an earlier run (:mod:`fleet_controller.sim.artefacts`):
     the fleet then starts with those UAVs' SoH and learned policies (Sec. 5.4).
+
+    Several fulfilment centres (beyond the paper): ``fcs`` lists their positions
+    ``(east_m, north_m)`` in the service area; each has its own fleet of ``uavs`` UAVs and
+    its own orders around it, one every ``tau_min`` on average, which ``routing`` hands to
+    an FC (:mod:`fleet_controller.sim.region`). ``None`` is the paper: one FC.
     """
 
     uavs: int = 25
@@ -97,6 +140,8 @@ class SimConfig:
     policies: str | None = None
     energy: energy.EnergyParams = field(default_factory=energy.EnergyParams)
     preset: str = "paper"
+    fcs: tuple[tuple[float, float], ...] | None = None
+    routing: str = "nearest"
 
     def __post_init__(self) -> None:
         if isinstance(self.uavs, bool) or not isinstance(self.uavs, int) or self.uavs < 1:
@@ -178,6 +223,14 @@ class SimConfig:
             raise ConfigError(f"energy must be EnergyParams, got {self.energy!r}")
         if self.preset not in PRESETS:
             raise ConfigError(f"unknown preset {self.preset!r}; choose one of {sorted(PRESETS)}")
+        if self.fcs is not None:
+            object.__setattr__(self, "fcs", _check_fcs(self.fcs))
+            if len(self.fcs) > 1 and (self.soh is not None or self.policies is not None):
+                raise ConfigError(
+                    "soh and policies give one fleet; with several fcs each FC draws its own"
+                )
+        if self.routing not in ROUTINGS:
+            raise ConfigError(f"routing must be one of {', '.join(ROUTINGS)}, got {self.routing!r}")
 
     # -- derived ---------------------------------------------------------------------------
 
@@ -207,12 +260,22 @@ class SimConfig:
         """A copy with ``changes`` (validated)."""
         return replace(self, **changes)
 
+    @property
+    def n_fcs(self) -> int:
+        """Number of fulfilment centres."""
+        return 1 if self.fcs is None else len(self.fcs)
+
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-able dict of every field."""
+        """A JSON-able dict of every field (``fcs`` and ``routing`` only with several FCs,
+        so that a one-FC record is the paper's record)."""
         d = asdict(self)
         for k in ("scaler_mean", "scaler_scale", "soh"):
             if d[k] is not None:
                 d[k] = list(d[k])
+        if self.fcs is None:
+            del d["fcs"], d["routing"]
+        else:
+            d["fcs"] = [list(p) for p in self.fcs]
         return d
 
     @classmethod
@@ -226,6 +289,14 @@ class SimConfig:
         data.pop("preset", None)
         if preset_name not in PRESETS:
             raise ConfigError(f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}")
+        if "fc_spacing_m" in data and not isinstance(data.get("fcs"), int):
+            raise ConfigError("fc_spacing_m needs fcs = N (a grid of N FCs)")
+        if isinstance(data.get("fcs"), int) and not isinstance(data["fcs"], bool):
+            spacing = data.pop("fc_spacing_m", None)
+            data["fcs"] = fc_grid(
+                data["fcs"],
+                data.get("distance_max_m", 6000.0) if spacing is None else spacing,
+            )
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:

@@ -7,12 +7,12 @@ policies) into the flat record that ``fleet sim --json`` and ``fleet run --json`
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["METRIC_KEYS", "backlog_age_h_by_week", "summarize"]
+__all__ = ["FC_KEYS", "METRIC_KEYS", "backlog_age_h_by_week", "summarize", "summarize_region"]
 
 WEEK_S = 7 * 24 * 3600.0
 
@@ -77,3 +77,75 @@ def summarize(
         "wall_s": float(wall_s),
         "config": config,
     }
+
+
+#: Per-FC keys of a region's record (``fcs``), besides the FC's position and fleet.
+FC_KEYS = (
+    "orders",
+    "delivered",
+    "aborted",
+    "lost",
+    "delivery_time_median_min",
+    "delivery_time_mean_min",
+    "pending",
+    "backlog_age_h_by_week",
+    "decision_accuracy_by_week",
+)
+
+
+def summarize_region(
+    *,
+    fcs: Sequence[tuple[float, float]],
+    cells: Sequence[Mapping[str, Any]],
+    delivery_times_s: Sequence[Sequence[float]],
+    pending_arrivals_s: Sequence[Sequence[float]],
+    placed_here: Sequence[int],
+    horizon_s: float,
+    wall_s: float,
+    config: dict[str, Any],
+) -> dict[str, Any]:
+    """The record of several FCs: the region's measures over every order, plus ``fcs``
+    (each FC's position, fleet and measures, :data:`FC_KEYS`) and every UAV in ``uavs``
+    with its ``fc`` (and ids numbered across the region, FC by FC).
+
+    ``cells`` are the FCs' own records (as :func:`summarize` makes them, with ``uavs``);
+    ``delivery_times_s`` and ``pending_arrivals_s`` their raw times, FC by FC.
+    """
+    acc = [c.get("decision_accuracy_by_week") for c in cells]
+    accuracy = (
+        None
+        if any(a is None for a in acc)
+        else [float(np.mean(w)) for w in zip(*acc, strict=False)]  # type: ignore[arg-type]
+    )
+    arrivals = int(sum(c["orders"] for c in cells))
+    record = summarize(
+        arrivals_s=range(arrivals),  # only their number counts here
+        delivery_times_s=[t for ts in delivery_times_s for t in ts],
+        pending_arrivals_s=[t for ts in pending_arrivals_s for t in ts],
+        aborted=sum(int(c["aborted"]) for c in cells),
+        lost=sum(int(c["lost"]) for c in cells),
+        horizon_s=horizon_s,
+        accuracy_by_week=accuracy,
+        wall_s=wall_s,
+        config=config,
+    )
+    uavs: list[dict[str, Any]] = []
+    per_fc: list[dict[str, Any]] = []
+    for j, c in enumerate(cells):
+        fleet = list(c.get("uavs") or [])
+        base = len(uavs)
+        uavs.extend({**u, "uav_id": base + int(u["uav_id"]), "fc": j} for u in fleet)
+        per_fc.append(
+            {
+                "fc": j,
+                "east_m": float(fcs[j][0]),
+                "north_m": float(fcs[j][1]),
+                "uavs": len(fleet),
+                "placed_here": int(placed_here[j]),
+                **{k: c.get(k) for k in FC_KEYS},
+                "seed": c["config"]["seed"],
+            }
+        )
+    record["uavs"] = uavs
+    record["fcs"] = per_fc
+    return record

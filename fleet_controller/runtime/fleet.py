@@ -284,6 +284,7 @@ async def open_fleet(
     uav_timeout_s: float = 5.0,
     agent_class: Callable[..., AgentService] = AgentService,
     before_close: Callable[[LiveRun], Awaitable[None]] | None = None,
+    schedule: tuple[Any, Any, Any, Any] | None = None,
 ) -> AsyncIterator[LiveRun]:
     """Start a run (FC and/or agents), yield it running, and stop it cleanly on exit.
 
@@ -304,6 +305,9 @@ async def open_fleet(
         uav_timeout_s: The FC's silence timeout (wall seconds).
         agent_class: Builds each agent service (``AgentService``'s signature).
         before_close: Awaited after every vehicle is home, before the bus closes.
+        schedule: The FC's generated orders ``(arrival_s, distance_m, mass_kg,
+            bearing_deg)``; default the paper's draw from the seed (one FC of a region
+            gets those routed to it, :mod:`fleet_controller.runtime.region`).
 
     On exit the FC and the orders file stop first, then the agents (missions stop with
     them), then every vehicle that is not on the ground is sent home and waited for
@@ -328,6 +332,7 @@ async def open_fleet(
             uav_timeout_s=uav_timeout_s,
             agent_class=agent_class,
             before_close=before_close,
+            schedule=schedule,
         ) as run:
             yield run
     except BaseExceptionGroup as group:
@@ -355,8 +360,14 @@ async def _open_fleet(
     uav_timeout_s: float,
     agent_class: Callable[..., AgentService],
     before_close: Callable[[LiveRun], Awaitable[None]] | None,
+    schedule: tuple[Any, Any, Any, Any] | None,
 ) -> AsyncIterator[LiveRun]:
     sim = config.sim
+    if sim.fcs is not None:
+        raise ConfigError(
+            f"one run is one FC; fcs={sim.fcs!r} is a region: use "
+            "fleet_controller.runtime.region.open_region"
+        )
     ids = list(range(sim.uavs)) if agents is None else list(agents)
     for uid in ids:
         if isinstance(uid, bool) or not isinstance(uid, int) or not 0 <= uid < sim.uavs:
@@ -418,7 +429,7 @@ async def _open_fleet(
                 fc_core,
                 bus,
                 clock,
-                schedule=order_schedule(sim),
+                schedule=order_schedule(sim) if schedule is None else schedule,
                 horizon_s=config.horizon_s,
                 store=store,
                 roster=range(sim.uavs),

@@ -78,6 +78,10 @@ class SimResult:
     events: list[tuple[Any, ...]] = field(default_factory=list)
     policies: list[dict[str, Any] | None] = field(default_factory=list)
     auctions: int = 0
+    #: Each delivered order's delivery time (s), and the arrival time of each order not
+    #: delivered by the end, from which a region merges its FCs' records.
+    delivery_times_s: list[float] = field(default_factory=list)
+    pending_arrivals_s: list[float] = field(default_factory=list)
 
     def fleet_policies(self) -> FleetPolicies:
         """The learned policies and SoH of the fleet at the end, for a later run."""
@@ -102,11 +106,23 @@ class Simulation:
         every slot: the plain 2-s reference.
     record_events : bool, default False
         Keep a log of ``(time_s, event, uav_id, order_id, detail)`` tuples.
+    schedule : (arrival_s, distance_m, mass_kg, bearing_deg) arrays, optional
+        This FC's orders (e.g. those a region routed to it, see
+        :mod:`fleet_controller.sim.region`); default: the paper's draw from the seed.
     """
 
     def __init__(
-        self, config: SimConfig, *, skip_idle: bool = True, record_events: bool = False
+        self,
+        config: SimConfig,
+        *,
+        skip_idle: bool = True,
+        record_events: bool = False,
+        schedule: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> None:
+        if config.fcs is not None:
+            raise ConfigError(
+                f"a Simulation is one FC; fcs={config.fcs!r} is a region: use run_region"
+            )
         self.cfg = config
         self.skip_idle = skip_idle
         self.record_events = record_events
@@ -120,7 +136,7 @@ class Simulation:
         self._inv_q = round(1.0 / self._q) if 0 < self._q < 1 else 0
 
         seeds = streams(config.seed)
-        sched = order_schedule(config)
+        sched = order_schedule(config) if schedule is None else schedule
         self._arrival, self._dist, self._mass, self._bearing = sched
         self._n_orders = n_orders = sched[0].size
         self._orders = [
@@ -567,10 +583,23 @@ class Simulation:
             for a in self.agents
         ]
         return SimResult(
-            metrics=metrics, events=self.events, policies=policies, auctions=self.auctions
+            metrics=metrics,
+            events=self.events,
+            policies=policies,
+            auctions=self.auctions,
+            delivery_times_s=list(self.delivery_times_s),
+            pending_arrivals_s=pending,
         )
 
 
 def run_trial(config: SimConfig, **kwargs: Any) -> dict[str, Any]:
-    """Run one trial and return its metrics record (see :data:`metrics.METRIC_KEYS`)."""
+    """Run one trial and return its metrics record (see :data:`metrics.METRIC_KEYS`).
+
+    With several FCs (``config.fcs``) the trial is a region
+    (:func:`fleet_controller.sim.region.run_region`).
+    """
+    if config.fcs is not None:
+        from fleet_controller.sim.region import run_region
+
+        return run_region(config, **kwargs).metrics
     return Simulation(config, **kwargs).run().metrics

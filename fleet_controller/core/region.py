@@ -1,0 +1,115 @@
+"""Several fulfilment centres in one service area: where orders come from and which FC
+takes each (beyond the paper, its future work). Shared by both drivers.
+
+A region is ``config.fcs``: FC positions ``(east_m, north_m)``. Each FC has its own fleet of
+``config.uavs`` UAVs, its own queue and advertisement clock, and is a *cell*: a paper trial
+of its own with the orders routed to it (:func:`cell_configs`).
+
+Orders come from every FC's surroundings: each FC's area places one order every
+``tau_min`` on average, with the paper's distance, bearing and mass draws around that FC
+(so the whole area places ``len(fcs)`` times as many). A routing strategy then hands each
+order to an FC:
+
+- ``nearest``: the FC closest to the order's position (the FC it was drawn around on a
+  tie). Cells are then independent, and each runs exactly as a one-FC trial would.
+
+With one FC the region is the paper's trial, the same record for the same seed: the order
+draw, the cell's seed and every stream are the one-FC ones.
+
+Random inputs: the orders come from the region's seed as for one FC (at ``tau / K``), the
+FC each order is drawn around from its own stream, and cell ``j``'s SoH, initial fits and
+accuracy samples from :func:`cell_seed` ``(seed, j)`` (cell 0: the seed itself).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleet_controller.core.config import SimConfig
+from fleet_controller.core.scenario import order_schedule
+
+__all__ = ["RegionOrders", "Schedule", "cell_configs", "cell_seed", "region_orders"]
+
+Schedule = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+#: Spawn key of the stream that picks which FC's surroundings place each order.
+_ORIGIN_STREAM = 0x0F0C
+
+
+def cell_seed(seed: int, j: int) -> int:
+    """The seed of cell ``j`` (cell 0 keeps ``seed``: one FC is the paper's trial)."""
+    if j == 0:
+        return seed
+    state = np.random.SeedSequence(seed, spawn_key=(_ORIGIN_STREAM, j)).generate_state(2)
+    return int(state[0]) << 32 | int(state[1])
+
+
+def cell_configs(config: SimConfig) -> list[SimConfig]:
+    """One paper trial's configuration per FC (its own seed, no region fields)."""
+    return [config.replace(fcs=None, seed=cell_seed(config.seed, j)) for j in range(config.n_fcs)]
+
+
+@dataclass(frozen=True, slots=True)
+class RegionOrders:
+    """Every order of the region with where it is and where it went."""
+
+    arrival_s: np.ndarray
+    mass_kg: np.ndarray
+    origin: np.ndarray  #: the FC whose surroundings placed it
+    east_m: np.ndarray
+    north_m: np.ndarray
+    fc: np.ndarray  #: the FC it was routed to
+    distance_m: np.ndarray  #: from that FC
+    bearing_deg: np.ndarray  #: from that FC
+    n_fcs: int
+
+    def placed_counts(self) -> list[int]:
+        """How many orders each FC's surroundings placed."""
+        return [int(x) for x in np.bincount(self.origin, minlength=self.n_fcs)]
+
+    def schedule(self, j: int) -> Schedule:
+        """FC ``j``'s orders, in arrival order, as :class:`Simulation` takes them."""
+        k = self.fc == j
+        return (self.arrival_s[k], self.distance_m[k], self.mass_kg[k], self.bearing_deg[k])
+
+
+def region_orders(config: SimConfig) -> RegionOrders:
+    """Draw the region's orders and route them (``config.routing``)."""
+    fcs = np.asarray(config.fcs if config.fcs is not None else ((0.0, 0.0),), dtype=float)
+    n_fcs = len(fcs)
+    t, d, m, b = order_schedule(config.replace(fcs=None, tau_min=config.tau_min / n_fcs))
+    if n_fcs == 1:
+        origin = np.zeros(t.size, dtype=np.intp)
+    else:
+        ss = np.random.SeedSequence(config.seed, spawn_key=(_ORIGIN_STREAM,))
+        origin = np.random.default_rng(ss).integers(0, n_fcs, t.size)
+    rad = np.radians(b)
+    east = fcs[origin, 0] + d * np.sin(rad)
+    north = fcs[origin, 1] + d * np.cos(rad)
+    # Distance from every FC; from the FC an order was drawn around, exactly the draw.
+    dist = np.hypot(east[:, None] - fcs[None, :, 0], north[:, None] - fcs[None, :, 1])
+    rows = np.arange(t.size)
+    dist[rows, origin] = d
+    if config.routing == "nearest":
+        fc = np.where(dist[rows, origin] <= dist.min(axis=1), origin, dist.argmin(axis=1))
+    else:  # pragma: no cover - SimConfig validates routing
+        raise ValueError(f"unknown routing {config.routing!r}")
+    own = fc == origin
+    bearing = np.where(
+        own,
+        b,
+        np.degrees(np.arctan2(east - fcs[fc, 0], north - fcs[fc, 1])) % 360.0,
+    )
+    return RegionOrders(
+        arrival_s=t,
+        mass_kg=m,
+        origin=origin,
+        east_m=east,
+        north_m=north,
+        fc=fc,
+        distance_m=dist[rows, fc],
+        bearing_deg=bearing,
+        n_fcs=n_fcs,
+    )

@@ -1,0 +1,185 @@
+"""Several fulfilment centres: the order draw and routing, the fast simulator, the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fleet_controller.core.config import SimConfig, fc_grid
+from fleet_controller.core.errors import ConfigError
+from fleet_controller.core.region import cell_configs, cell_seed, region_orders
+from fleet_controller.core.scenario import order_schedule
+from fleet_controller.sim import run_trial
+from fleet_controller.sim.region import run_region
+
+FLEET = [sys.executable, "-m", "fleet_controller.cli"]
+
+
+def _without_wall(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k != "wall_s"}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 7])
+@pytest.mark.parametrize("where", [(0.0, 0.0), (2500.0, -1200.0)])
+def test_one_fc_is_the_papers_trial_record_for_record(seed: int, where) -> None:
+    paper = SimConfig(tau_min=20.0, weeks=1.0, seed=seed)
+    one = paper.replace(fcs=(where,))
+    assert _without_wall(run_trial(one)) == _without_wall(run_trial(paper))
+    assert _without_wall(run_region(one).metrics) == _without_wall(run_trial(paper))
+
+
+def test_fc_grid_is_centred_square_and_row_by_row() -> None:
+    assert fc_grid(1, 5000.0) == ((0.0, 0.0),)
+    assert fc_grid(4, 6000.0) == (
+        (-3000.0, -3000.0),
+        (3000.0, -3000.0),
+        (-3000.0, 3000.0),
+        (3000.0, 3000.0),
+    )
+    ten = fc_grid(10, 1000.0)
+    assert len(set(ten)) == 10 and max(abs(e) for e, _ in ten) == 1500.0
+    assert SimConfig.from_mapping({"fcs": 4}).fcs == fc_grid(4, 6000.0)  # spacing: d_max
+    assert SimConfig.from_mapping({"fcs": 2, "fc_spacing_m": 500}).fcs == (
+        (-250.0, 0.0),
+        (250.0, 0.0),
+    )
+
+
+@pytest.mark.parametrize(
+    ("fields", "match"),
+    [
+        ({"fcs": 0}, "fcs must be a whole number >= 1, got 0"),
+        ({"fcs": []}, r"at least one position, got \[\]"),
+        ({"fcs": [[0, 0], [0, 0]]}, "position twice"),
+        ({"fcs": [[0, 0, 1]]}, r"\(east_m, north_m\), got \[0, 0, 1\]"),
+        ({"fcs": [[0, float("nan")]]}, "fcs position must be a finite number, got nan"),
+        ({"fcs": [[0, True]]}, "fcs position must be a finite number, got True"),
+        ({"fcs": "0,0"}, "fcs must list"),
+        ({"fcs": [[0, 0]], "fc_spacing_m": 10}, "fc_spacing_m needs fcs = N"),
+        ({"fcs": 2, "fc_spacing_m": -1}, "fc_spacing_m must be > 0, got -1"),
+        ({"routing": "cheapest"}, "routing must be one of .*got 'cheapest'"),
+        ({"fcs": 2, "soh": [0.9] * 25}, "each FC draws its own"),
+    ],
+)
+def test_bad_regions_are_refused_naming_the_value(fields, match) -> None:
+    with pytest.raises(ConfigError, match=match):
+        SimConfig.from_mapping(fields)
+
+
+def test_orders_go_to_the_nearest_fc_and_keep_their_draw_around_their_own() -> None:
+    cfg = SimConfig.from_mapping({"fcs": 4, "weeks": 1.0, "seed": 3, "tau_min": 10.0})
+    orders = region_orders(cfg)
+    fcs = np.asarray(cfg.fcs)
+    dist = np.hypot(orders.east_m[:, None] - fcs[:, 0], orders.north_m[:, None] - fcs[:, 1])
+    rows = np.arange(orders.fc.size)
+    np.testing.assert_allclose(orders.distance_m, dist.min(axis=1), rtol=1e-9, atol=1e-6)
+    assert (dist[rows, orders.fc] <= dist.min(axis=1) + 1e-6).all()
+    # Each FC's surroundings place one order per tau on average: 4 x a week / 10 min.
+    assert orders.fc.size == pytest.approx(4 * 7 * 24 * 6, rel=0.05)
+    assert sorted(set(orders.origin.tolist())) == [0, 1, 2, 3]
+    assert sum(orders.placed_counts()) == orders.fc.size
+    # The one-FC draw is the region's for the FC an order was drawn around.
+    _, d, _, b = order_schedule(cfg.replace(fcs=None, tau_min=2.5))
+    own = orders.fc == orders.origin
+    assert own.mean() > 0.5
+    np.testing.assert_array_equal(orders.distance_m[own], d[own])
+    np.testing.assert_array_equal(orders.bearing_deg[own], b[own])
+    # A moved order's bearing from its FC points at its position.
+    moved = ~own
+    j = orders.fc[moved]
+    rad = np.radians(orders.bearing_deg[moved])
+    np.testing.assert_allclose(
+        fcs[j, 0] + orders.distance_m[moved] * np.sin(rad), orders.east_m[moved], atol=1e-6
+    )
+    for k in range(4):
+        arrival = orders.schedule(k)[0]
+        assert (np.diff(arrival) >= 0).all()
+
+
+def test_cells_have_their_own_seeds_and_the_first_keeps_the_trials() -> None:
+    cfg = SimConfig.from_mapping({"fcs": 3, "seed": 11})
+    seeds = [c.seed for c in cell_configs(cfg)]
+    assert seeds[0] == 11 and len(set(seeds)) == 3
+    assert all(c.fcs is None for c in cell_configs(cfg))
+    assert cell_seed(11, 2) == cell_seed(11, 2) != cell_seed(12, 2)
+
+
+def test_several_fcs_at_the_matching_load_deliver_at_least_one_fcs_share() -> None:
+    """Each FC with 25 UAVs and its own orders every 15 min is the paper's load; 4 of them
+    side by side share the orders on their borders and deliver at least as large a
+    share as one alone."""
+    one = run_trial(SimConfig(tau_min=15.0, weeks=1.0, seed=1))
+    region = run_trial(SimConfig.from_mapping({"fcs": 4, "tau_min": 15.0, "weeks": 1.0, "seed": 1}))
+    assert region["delivered"] / region["orders"] >= one["delivered"] / one["orders"]
+    per = region["fcs"]
+    assert [f["fc"] for f in per] == [0, 1, 2, 3]
+    for key in ("orders", "delivered", "aborted", "lost", "pending"):
+        assert sum(f[key] for f in per) == region[key]
+    assert sum(f["placed_here"] for f in per) == region["orders"]
+    assert len(region["uavs"]) == 100 and {u["fc"] for u in region["uavs"]} == {0, 1, 2, 3}
+    assert [u["uav_id"] for u in region["uavs"]] == list(range(100))
+    assert region["config"]["fcs"] == [list(p) for p in fc_grid(4, 6000.0)]
+    # The region's median is over every delivery, so it lies within the FCs' medians.
+    medians = [f["delivery_time_median_min"] for f in per]
+    assert min(medians) <= region["delivery_time_median_min"] <= max(medians)
+    assert math.isfinite(region["delivery_time_mean_min"])
+
+
+def test_fleet_sim_fcs_json_and_table() -> None:
+    args = ["sim", "--fcs", "3", "--uavs", "5", "--tau", "30", "--weeks", "0.2", "--seed", "2"]
+    out = subprocess.run([*FLEET, *args, "--json"], capture_output=True, text=True, check=True)
+    record = json.loads(out.stdout)
+    assert len(record["fcs"]) == 3 and record["config"]["routing"] == "nearest"
+    table = subprocess.run([*FLEET, *args], capture_output=True, text=True, check=True).stdout
+    assert "3 FCs x 5 UAVs" in table and "3 FCs, routing nearest" in table
+    bad = subprocess.run(
+        [*FLEET, *args, "--events", "x.jsonl"], capture_output=True, text=True, check=False
+    )
+    assert bad.returncode == 2 and "--events and --export-policies take one FC" in bad.stderr
+
+
+def test_a_toml_file_lists_fc_positions(tmp_path) -> None:
+    f = tmp_path / "two.toml"
+    f.write_text('fcs = [[0, 0], [4000, 1500]]\nrouting = "nearest"\nuavs = 4\n')
+    cfg = SimConfig.from_toml(f)
+    assert cfg.fcs == ((0.0, 0.0), (4000.0, 1500.0)) and cfg.n_fcs == 2
+    assert SimConfig.from_toml(f, overrides={"fcs": 3}).n_fcs == 3
+
+
+@pytest.mark.network
+@pytest.mark.asyncio
+async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path) -> None:
+    """Two FCs in the loop: each its own emulated fleet homed at its position, its own
+    routed orders, all on one clock; the record merges them."""
+    from energy.geo import offset_latlon
+    from fleet_controller.runtime.clock import ClockView
+    from fleet_controller.runtime.fleet import LiveConfig
+    from fleet_controller.runtime.region import open_region, region_metrics
+
+    sim = SimConfig.from_mapping({"fcs": [[-2000, 0], [2000, 500]], "uavs": 2, "tau_min": 8.0})
+    home = (47.397742, 8.545594, 488.0)
+    cfg = LiveConfig(sim=sim, hours=0.3, speedup=100.0, home=home, tlog=str(tmp_path / "d.tlog"))
+    async with open_region(cfg) as region:
+        assert len(region.runs) == 2
+        for run, (east, north) in zip(region.runs, sim.fcs, strict=True):
+            lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
+            for s in run.agents:
+                assert s.vehicle.home[:2] == pytest.approx((lat, lon), abs=1e-6)
+            assert isinstance(run.clock, ClockView) and run.clock.base is region.clock
+        await region.wait()
+    record = region_metrics(region)
+    horizon = min(r.end_sim_s for r in region.runs)
+    for j, f in enumerate(record["fcs"]):
+        arrivals = region.orders.schedule(j)[0]
+        assert f["orders"] == int(np.count_nonzero(arrivals < region.runs[j].end_sim_s))
+        assert f["uavs"] == 2
+    assert horizon > 0.29 * 3600
+    assert record["orders"] == sum(f["orders"] for f in record["fcs"]) > 0
+    assert record["lost"] == 0 and record["airborne_at_end"] == []
+    assert (tmp_path / "d-fc0.tlog").stat().st_size > 0
+    assert (tmp_path / "d-fc1.tlog").stat().st_size > 0
