@@ -183,3 +183,59 @@ async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path)
     assert record["lost"] == 0 and record["airborne_at_end"] == []
     assert (tmp_path / "d-fc0.tlog").stat().st_size > 0
     assert (tmp_path / "d-fc1.tlog").stat().st_size > 0
+
+
+@pytest.mark.parametrize("strategy", ["least-confident", "reservation", "oracle"])
+def test_feeding_orders_one_by_one_replays_the_trial_exactly(strategy: str) -> None:
+    """The auction's driver feeds each FC its orders as they arrive, asking for an offer
+    first; fed the paper's own orders, a cell gives the paper's record."""
+    from fleet_controller.sim import Simulation
+
+    cfg = SimConfig(tau_min=20.0, seed=4, weeks=0.5, strategy=strategy)
+    t, d, m, b = order_schedule(cfg)
+    sim = Simulation(cfg, schedule=tuple(x[:0] for x in (t, d, m, b)))
+    for k in range(t.size):
+        offer, windows = sim.offer(float(t[k]), float(d[k]), float(m[k]))
+        assert offer >= t[k]
+        sim.feed(float(t[k]), float(d[k]), float(m[k]), float(b[k]), windows=windows)
+    fed = sim.finish().metrics
+    assert _without_wall(fed) == _without_wall(Simulation(cfg).run().metrics)
+    with pytest.raises(ValueError, match="arrives before sim time"):
+        sim.feed(1.0, 2000.0, 1.0, 0.0)
+
+
+def test_the_fleet_wide_windows_are_each_uavs_own() -> None:
+    """order_windows computes every waiting UAV's window at once; the per-UAV path (used
+    for policies that are not linear) gives the same values."""
+    from fleet_controller.sim import Simulation
+
+    sim = Simulation(SimConfig(tau_min=15.0, seed=2, weeks=0.2))
+    sim.advance(0.1 * 7 * 24 * 3600)
+    assert sim._wait  # some UAVs charge at the FC now
+    for d, m in ((1200.0, 0.6), (4000.0, 2.5), (5900.0, 4.9)):
+        fast = sim.order_windows(sim._now, d, m)
+        sim._all_linear = False
+        slow = sim.order_windows(sim._now, d, m)
+        sim._all_linear = True
+        np.testing.assert_array_equal(fast[0], slow[0])
+        np.testing.assert_array_equal(fast[1], slow[1])
+
+
+def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
+    paper = SimConfig(tau_min=20.0, weeks=0.5, seed=3)
+    one = paper.replace(fcs=((0.0, 0.0),), routing="auction")
+    assert _without_wall(run_trial(one)) == _without_wall(run_trial(paper))
+    cfg = SimConfig.from_mapping(
+        {"fcs": 4, "uavs": 10, "tau_min": 20.0, "weeks": 0.5, "seed": 3, "routing": "auction"}
+    )
+    a, b = run_trial(cfg), run_trial(cfg)
+    assert _without_wall(a) == _without_wall(b)  # deterministic
+    nearest = run_trial(cfg.replace(routing="nearest"))
+    assert a["orders"] == nearest["orders"]
+    assert [f["orders"] for f in a["fcs"]] != [f["orders"] for f in nearest["fcs"]]
+    for key in ("orders", "delivered", "aborted", "pending"):
+        assert sum(f[key] for f in a["fcs"]) == a[key]
+    from fleet_controller.sim.region import run_region
+
+    result = run_region(cfg)
+    assert len(result.policies) == 40 and result.auctions > 0

@@ -62,7 +62,7 @@ def _num(
 
 
 #: How orders are handed to fulfilment centres (:mod:`fleet_controller.sim.region`).
-ROUTINGS = ("nearest",)
+ROUTINGS = ("nearest", "auction")
 
 
 def fc_grid(n: int, spacing_m: float) -> tuple[tuple[float, float], ...]:

@@ -367,6 +367,11 @@ class LinearSvmPolicy:
         always = a >= 0
         return np.where(always, -np.inf, np.inf), np.where(always, np.inf, -np.inf)
 
+    @property
+    def scaler(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """The feature standardisation ``(mean, scale)`` of ``[distance, mass, SoC]``."""
+        return self._mu, self._sigma  # type: ignore[return-value]
+
     def required_soc(self, distance_m: float, mass_kg: float) -> float | None:
         """The SoC ``s*`` with ``f(d, m, s*) = 0`` when ``f`` rises with SoC, else ``None``."""
         w = self.coef_

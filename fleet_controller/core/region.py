@@ -12,6 +12,10 @@ order to an FC:
 
 - ``nearest``: the FC closest to the order's position (the FC it was drawn around on a
   tie). Cells are then independent, and each runs exactly as a one-FC trial would.
+- ``auction``: when the order arrives, every FC within ``distance_max_m`` of it offers
+  when it could deliver it: the start (a UAV of its fleet inside its bid window for the
+  order, and the orders queued before it advertised once) plus the flight out. The
+  earliest offer wins; the nearest FC on a tie or when no FC can offer a time.
 
 With one FC the region is the paper's trial, the same record for the same seed: the order
 draw, the cell's seed and every stream are the one-FC ones.
@@ -23,6 +27,7 @@ accuracy samples from :func:`cell_seed` ``(seed, j)`` (cell 0: the seed itself).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,6 +69,11 @@ class RegionOrders:
     distance_m: np.ndarray  #: from that FC
     bearing_deg: np.ndarray  #: from that FC
     n_fcs: int
+    #: distance from every FC (orders x FCs); from its origin FC exactly the draw
+    distances_m: np.ndarray
+    #: bearing of the order from its origin FC, as drawn
+    drawn_bearing_deg: np.ndarray
+    fc_positions: np.ndarray  #: (east_m, north_m) of every FC
 
     def placed_counts(self) -> list[int]:
         """How many orders each FC's surroundings placed."""
@@ -74,9 +84,36 @@ class RegionOrders:
         k = self.fc == j
         return (self.arrival_s[k], self.distance_m[k], self.mass_kg[k], self.bearing_deg[k])
 
+    def bearing_from(self, k: int, j: int) -> float:
+        """Bearing (deg) of order ``k`` from FC ``j`` (the drawn one from its origin)."""
+        if j == self.origin[k]:
+            return float(self.drawn_bearing_deg[k])
+        e, n = self.fc_positions[j]
+        return float(np.degrees(np.arctan2(self.east_m[k] - e, self.north_m[k] - n)) % 360.0)
+
+    def routed(self, fc: np.ndarray) -> RegionOrders:
+        """The same orders routed to ``fc`` (one FC index per order)."""
+        fc = np.asarray(fc, dtype=np.intp)
+        rows = np.arange(fc.size)
+        pos = self.fc_positions
+        own = fc == self.origin
+        bearing = np.where(
+            own,
+            self.drawn_bearing_deg,
+            np.degrees(np.arctan2(self.east_m - pos[fc, 0], self.north_m - pos[fc, 1])) % 360.0,
+        )
+        return dataclasses.replace(
+            self, fc=fc, distance_m=self.distances_m[rows, fc], bearing_deg=bearing
+        )
+
 
 def region_orders(config: SimConfig) -> RegionOrders:
-    """Draw the region's orders and route them (``config.routing``)."""
+    """Draw the region's orders and route them to the nearest FC.
+
+    ``nearest`` routing is final; an ``auction`` is held when each order arrives, by the
+    driver that knows the FCs' state (:mod:`fleet_controller.sim.region`), and falls back
+    on the nearest FC.
+    """
     fcs = np.asarray(config.fcs if config.fcs is not None else ((0.0, 0.0),), dtype=float)
     n_fcs = len(fcs)
     t, d, m, b = order_schedule(config.replace(fcs=None, tau_min=config.tau_min / n_fcs))
@@ -92,24 +129,19 @@ def region_orders(config: SimConfig) -> RegionOrders:
     dist = np.hypot(east[:, None] - fcs[None, :, 0], north[:, None] - fcs[None, :, 1])
     rows = np.arange(t.size)
     dist[rows, origin] = d
-    if config.routing == "nearest":
-        fc = np.where(dist[rows, origin] <= dist.min(axis=1), origin, dist.argmin(axis=1))
-    else:  # pragma: no cover - SimConfig validates routing
-        raise ValueError(f"unknown routing {config.routing!r}")
-    own = fc == origin
-    bearing = np.where(
-        own,
-        b,
-        np.degrees(np.arctan2(east - fcs[fc, 0], north - fcs[fc, 1])) % 360.0,
-    )
-    return RegionOrders(
+    nearest = np.where(dist[rows, origin] <= dist.min(axis=1), origin, dist.argmin(axis=1))
+    drawn = RegionOrders(
         arrival_s=t,
         mass_kg=m,
         origin=origin,
         east_m=east,
         north_m=north,
-        fc=fc,
-        distance_m=dist[rows, fc],
-        bearing_deg=bearing,
+        fc=origin,
+        distance_m=d,
+        bearing_deg=b,
         n_fcs=n_fcs,
+        distances_m=dist,
+        drawn_bearing_deg=b,
+        fc_positions=fcs,
     )
+    return drawn.routed(nearest)

@@ -178,6 +178,17 @@ class Simulation:
         self._offsets = np.arange(self._n_orders + 1) * self._period
         self._next_tick = 0
         self._next_order = 0
+        # Every UAV's linear policy in rows, and its charge (soc0, t0) as arrays, for the bid
+        # windows of one task for the whole fleet at once (order_windows).
+        self._lines = np.full((n, 10), np.nan)
+        self._all_linear = all(isinstance(a.policy, LinearSvmPolicy) for a in self.agents)
+        self._reserves = np.array([bool(a.reservations) for a in self.agents], dtype=bool)
+        self._soc0_arr = np.full(n, 100.0)
+        self._t0_arr = np.zeros(n)
+        self._started: float | None = None
+        self._week_ends: list[float] = []
+        self._wk = 0
+        self._now = 0.0  # played up to here (advance)
         self.delivery_times_s: list[float] = []
         self.aborted = 0
         self.lost = 0
@@ -257,6 +268,9 @@ class Simulation:
         That is every unfinished order (queued, or in flight and maybe re-queued later) and
         the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
         """
+        self._line(i)
+        self._soc0_arr[i] = self._soc0[i]
+        self._t0_arr[i] = self._t0[i]
         end = min(self._n_orders, self._next_order + _CHUNK)
         known = self.fc.queue.ids()
         known += [a.attempt.order_id for a in self.agents if a.attempt is not None]
@@ -515,42 +529,193 @@ class Simulation:
 
     def run(self) -> SimResult:
         """Run the trial to the end of the horizon and return its metrics."""
-        started = time.perf_counter()
+        self.advance(math.inf)
+        return self.finish()
+
+    def _start(self) -> None:
+        if self._started is not None:
+            return
+        self._started = time.perf_counter()
         cfg = self.cfg
-        horizon = cfg.horizon_s
         if cfg.accuracy_samples:
             self._accuracy_setup()
         for i in range(cfg.uavs):
             self._refresh_windows(i)
-        week_ends = [k * WEEK_S for k in range(1, n_weeks(horizon)) if k * WEEK_S < horizon]
-        wk = 0
+        horizon = cfg.horizon_s
+        self._week_ends = [k * WEEK_S for k in range(1, n_weeks(horizon)) if k * WEEK_S < horizon]
+
+    def advance(self, t_stop: float) -> None:
+        """Play every event and advertisement slot before ``t_stop`` (and the horizon).
+
+        Orders :meth:`feed` gives later must arrive at ``t_stop`` or after. ``advance(inf)``
+        plays the whole trial, as :meth:`run` does.
+        """
+        self._start()
+        horizon = self.cfg.horizon_s
+        week_ends = self._week_ends
         arrivals = self._arrival
-        n_orders = self._n_orders
         while True:
-            t_arr = float(arrivals[self._next_order]) if self._next_order < n_orders else math.inf
+            k = self._next_order
+            t_arr = float(arrivals[k]) if k < self._n_orders else math.inf
             t_uav, prio, i = self._peek_uav_event()
-            t_week = week_ends[wk] if wk < len(week_ends) else math.inf
+            t_week = week_ends[self._wk] if self._wk < len(week_ends) else math.inf
             t_evt = min(t_arr, t_uav, t_week, horizon)
-            slot = self._next_bid_slot(t_evt)
+            slot = self._next_bid_slot(min(t_evt, t_stop))
             if slot is not None:
                 self._auction(slot)
                 continue
-            if t_evt >= horizon:
+            if t_evt >= horizon or t_evt >= t_stop:
                 break
             if t_arr == t_evt:
-                self._on_arrival(self._next_order)
-                self.fc.add_order(self._orders[self._next_order])
-                self._log(t_arr, "order", -1, self._next_order, None)
+                self._on_arrival(k)
+                self.fc.add_order(self._orders[k])
+                self._log(t_arr, "order", -1, k, None)
                 self._next_order += 1
             elif t_uav == t_evt and prio < _P_WEEK:
                 heapq.heappop(self._heap)
                 self._on_uav_event(i, t_uav)
             else:
                 self._measure_accuracy()
-                wk += 1
+                self._wk += 1
+        self._now = max(self._now, min(t_stop, horizon))
+
+    def finish(self) -> SimResult:
+        """Play the rest of the trial and return its result."""
+        self.advance(math.inf)
         self._measure_accuracy()
-        wall = time.perf_counter() - started
-        return self._result(wall)
+        assert self._started is not None
+        return self._result(time.perf_counter() - self._started)
+
+    # -- orders fed one by one (a region's auction, fleet_controller.sim.region) -----------
+
+    def _grow(self, need: int) -> None:
+        cap = self._ta.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap, 64)
+        n = self.cfg.uavs
+
+        def grown(a: np.ndarray, fill: float) -> np.ndarray:
+            out = np.full((new, *a.shape[1:]), fill)
+            out[: a.shape[0]] = a
+            return out
+
+        self._arrival = grown(self._arrival, math.inf)
+        self._dist = grown(self._dist, 0.0)
+        self._mass = grown(self._mass, 0.0)
+        self._bearing = grown(self._bearing, 0.0)
+        self._ta = grown(self._ta, math.inf) if self._ta.size else np.full((new, n), np.inf)
+        self._tb = grown(self._tb, -math.inf) if self._tb.size else np.full((new, n), -np.inf)
+        self._offsets = np.arange(new + 1) * self._period
+
+    def _line(self, i: int) -> None:
+        """UAV ``i``'s linear policy as a row of :attr:`_lines` (after it learned)."""
+        pol = self.agents[i].policy
+        if isinstance(pol, LinearSvmPolicy):
+            (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
+            w = pol.coef_
+            self._lines[i] = (mu0, sg0, w[0], mu1, sg1, w[1], pol.intercept_, w[2], mu2, sg2)
+
+    def order_windows(
+        self, t: float, distance_m: float, mass_kg: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each waiting UAV's bid window in time ``(ta, tb)`` for a task ``(distance_m,
+        mass_kg)`` (as :meth:`_windows_for` computes them, for every UAV at once)."""
+        n = self.cfg.uavs
+        ta = np.full(n, np.inf)
+        tb = np.full(n, -np.inf)
+        if not self._wait:
+            return ta, tb
+        if not self._all_linear:
+            d = np.array([float(distance_m)])
+            m = np.array([float(mass_kg)])
+            for i in self._wait:
+                lo, hi = self._policy_window(self.agents[i], d, m, any_bid=True)
+                a, b = self._soc_window_to_time(i, lo, hi)
+                ta[i], tb[i] = a[0], b[0]
+            return ta, tb
+        idx = np.fromiter(self._wait, dtype=np.intp, count=len(self._wait))
+        mu0, sg0, w0, mu1, sg1, w1, b, w2, mu2, sg2 = self._lines[idx].T
+        a = (distance_m - mu0) / sg0 * w0 + (mass_kg - mu1) / sg1 * w1 + b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_star = mu2 - a * sg2 / w2
+        flat = w2 == 0
+        never = flat & (a < 0)  # SoC does not count and the task is refused: never bids
+        lo = np.where(w2 > 0, s_star, -np.inf)
+        lo = np.where(never, np.inf, lo)
+        hi = np.where(w2 < 0, s_star, np.inf)
+        hi = np.where(never, -np.inf, hi)
+        lo = np.where(self._reserves[idx] & (lo < 100.0), -np.inf, lo)
+        lo, hi = self._obs_window_to_true(lo, hi)
+        s0 = self._soc0_arr[idx]
+        t0 = self._t0_arr[idx]
+        head = 100.0 - s0
+        lo_w, hi_w = lo - _SOC_EPS, hi + _SOC_EPS
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a_t = t0 + self._tau_c * np.log(head / (100.0 - lo_w))
+            b_t = t0 + self._tau_c * np.log(head / (100.0 - hi_w))
+        ta[idx] = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, a_t))
+        tb[idx] = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, b_t))
+        return ta, tb
+
+    def offer(self, t: float, distance_m: float, mass_kg: float) -> tuple[float, Any]:
+        """When this FC could deliver a new task ``(distance_m, mass_kg)`` arriving at
+        ``t``: it starts once a waiting UAV is inside its bid window and every order queued
+        now was advertised once before it, and flies ``distance_m`` (``inf``: none of its
+        waiting UAVs would ever bid). Returns the offer and the windows, for :meth:`feed`."""
+        self.advance(t)
+        windows = self.order_windows(t, distance_m, mass_kg)
+        ta, tb = windows
+        start = np.maximum(ta, t)
+        ok = start <= tb
+        if not ok.any():
+            return math.inf, windows
+        begin = max(float(start[ok].min()), t + len(self.fc.queue) * self._period)
+        out = max(float(distance_m) - self.cfg.delivery_radius_m, 0.0) / self.params.speed_m_s
+        return begin + out, windows
+
+    def feed(
+        self,
+        arrival_s: float,
+        distance_m: float,
+        mass_kg: float,
+        bearing_deg: float,
+        windows: Any = None,
+    ) -> int:
+        """Add an order arriving at ``arrival_s`` (not before what was played); its id.
+
+        ``windows`` from :meth:`offer` at the same instant saves computing them again.
+        """
+        if arrival_s < self._now or (
+            self._n_orders and arrival_s < float(self._arrival[self._n_orders - 1])
+        ):
+            raise ValueError(f"order at {arrival_s!r} s arrives before sim time {self._now!r} s")
+        self.advance(arrival_s)
+        k = self._n_orders
+        self._grow(k + 1)
+        self._arrival[k] = arrival_s
+        self._dist[k] = distance_m
+        self._mass[k] = mass_kg
+        self._bearing[k] = bearing_deg
+        self._orders.append(
+            Order(
+                order_id=k,
+                arrival_s=float(arrival_s),
+                distance_m=float(distance_m),
+                mass_kg=float(mass_kg),
+                bearing_deg=float(bearing_deg),
+            )
+        )
+        self._n_orders = k + 1
+        ta, tb = (
+            windows if windows is not None else self.order_windows(arrival_s, distance_m, mass_kg)
+        )
+        self._ta[k] = ta
+        self._tb[k] = tb
+        for i in self._wait:
+            if self._win_end[i] == k:
+                self._win_end[i] = k + 1
+        return k
 
     def _result(self, wall_s: float) -> SimResult:
         cfg = self.cfg

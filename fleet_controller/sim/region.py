@@ -2,11 +2,13 @@
 
 The orders and their routing are :mod:`fleet_controller.core.region`'s (the same for
 ``fleet run``); each FC is a cell, a paper trial with the orders routed to it. With
-``nearest`` routing the cells are independent and run one after the other.
+``nearest`` routing the cells are independent and run one after the other; an
+``auction`` plays them side by side, order by order.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -31,12 +33,48 @@ def run_region(config: SimConfig, **kwargs: Any) -> SimResult:
     started = time.perf_counter()
     orders = region_orders(config)
     cells = cell_configs(config)
-    results = [
-        Simulation(c, schedule=orders.schedule(j), **kwargs).run() for j, c in enumerate(cells)
-    ]
+    if config.routing == "auction" and len(cells) > 1:
+        orders, results = _auction(config, orders, cells, kwargs)
+    else:
+        results = [
+            Simulation(c, schedule=orders.schedule(j), **kwargs).run() for j, c in enumerate(cells)
+        ]
     if len(cells) == 1:
         return results[0]
     return _merge(config, orders, cells, results, time.perf_counter() - started)
+
+
+def _auction(
+    config: SimConfig, orders: RegionOrders, cells: list[SimConfig], kwargs: dict[str, Any]
+) -> tuple[RegionOrders, list[SimResult]]:
+    """Every order to the FC (within reach) that offers the earliest start when it arrives.
+
+    The FCs play side by side, each up to the arrival of the next order it is asked about;
+    an FC out of reach of an order does not need to know about it, so it is only brought
+    up to date when it is asked.
+    """
+    empty = tuple(np.empty(0) for _ in range(4))
+    sims = [Simulation(c, schedule=empty, **kwargs) for c in cells]  # type: ignore[arg-type]
+    reach = config.distance_max_m
+    dist = orders.distances_m
+    nearest = orders.fc
+    fc = np.empty_like(nearest)
+    for k in range(orders.arrival_s.size):
+        t = float(orders.arrival_s[k])
+        mass = float(orders.mass_kg[k])
+        row = dist[k]
+        best = (math.inf, math.inf, int(nearest[k]), None)
+        for j in np.flatnonzero(row <= reach):
+            j = int(j)
+            value, windows = sims[j].offer(t, float(row[j]), mass)
+            cand = (value, float(row[j]), j, windows)
+            if cand[:2] < best[:2]:
+                best = cand
+        j = best[2]
+        fc[k] = j
+        windows = best[3] if math.isfinite(best[0]) else None
+        sims[j].feed(t, float(row[j]), mass, orders.bearing_from(k, j), windows=windows)
+    return orders.routed(fc), [s.finish() for s in sims]
 
 
 def _merge(
