@@ -239,3 +239,21 @@ def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
 
     result = run_region(cfg)
     assert len(result.policies) == 40 and result.auctions > 0
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (["--routing", "auction"], "routing 'auction' runs in the fast simulator"),
+        (["--web", "127.0.0.1:0"], "--web shows one FC"),
+        (["--base-port", "40000"], "base_port takes one FC"),
+    ],
+)
+def test_fleet_run_refuses_what_several_fcs_cannot_do_yet(extra, match) -> None:
+    out = subprocess.run(
+        [*FLEET, "run", "--fcs", "2", "--vehicles", "2", "--hours", "0.01", *extra],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert out.returncode == 2 and match in out.stderr, out.stderr

@@ -639,3 +639,74 @@ def test_bad_flags_exit_2(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["agent", "--mqtt", "mqtt://127.0.0.1:1", "--mavlink", "udpin:127.0.0.1:1"])
     assert exc.value.code == 2
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_two_fcs_each_with_its_fleet_on_its_own_prefix(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path
+) -> None:
+    """A split region: one ``fleet fc --fcs 2 --fc-index J`` per centre on its own MQTT
+    prefix, its agents with the same flags, its vehicles homed at its position; each FC
+    takes the orders routed to it and nothing else."""
+    from energy.geo import offset_latlon
+    from fleet_controller.core.region import cell_configs, region_orders
+
+    region = ["--fcs", "2", "--fc-spacing", "5000"]
+    sim = _sim().replace(fcs=((-2500.0, 0.0), (2500.0, 0.0)))
+    cells = cell_configs(sim)
+    default = mav_sim.EmulatorConfig()  # the FC's home when --home is not given: CMAC
+    home = (default.home_lat_deg, default.home_lon_deg)
+    async with contextlib.AsyncExitStack() as stack:
+        fcs = []
+        agents: list[list[subprocess.Popen[bytes]]] = []
+        for j, (east, north) in enumerate(sim.fcs):
+            lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
+            fleet = await stack.enter_async_context(
+                mav_sim.EmulatedFleet(
+                    mav_sim.EmulatorConfig(
+                        n_vehicles=UAVS,
+                        base_port=free_udp_base_port(UAVS),
+                        speedup=SPEEDUP,
+                        seed=SEED + j,
+                        soh=tuple(float(s) for s in fleet_soh(cells[j])),
+                        energy=sim.energy,
+                        params=EMULATOR_PARAMS["px4"],
+                        home_lat_deg=lat,
+                        home_lon_deg=lon,
+                    )
+                )
+            )
+            url = f"mqtt://{mqtt_broker.host}:{mqtt_broker.port}/fleet-fc{j}"
+            agents.append([])
+            for i, ep in enumerate(fleet.endpoints):
+                agents[j].append(
+                    procs.spawn(
+                        f"fc{j}-agent{i}",
+                        "agent",
+                        *("--uav-id", str(i), "--mavlink", ep.pymavlink_url, "--mqtt", url),
+                        *("--speedup", str(SPEEDUP), "--state-dir", str(tmp_path / f"s{j}")),
+                        *_experiment(),
+                        *region,
+                        *("--fc-index", str(j)),
+                    )
+                )
+            store = tmp_path / f"fc{j}.sqlite"
+            fcs.append(procs.spawn(f"fc{j}", *fc_argv(url, store, *region, "--fc-index", str(j))))
+        for j, fc in enumerate(fcs):
+            assert await procs.wait(fc) == 0, procs.log(f"fc{j}")
+            for p in agents[j]:  # as an operator would: the FC is done, its agents land
+                p.send_signal(signal.SIGTERM)
+            for p in agents[j]:
+                await procs.wait(p)
+        await procs.stop_all()
+    orders = region_orders(sim)
+    for j in range(2):
+        m = fc_result(procs, f"fc{j}")
+        arrivals = orders.schedule(j)[0]
+        assert m["orders"] == int(np.count_nonzero(arrivals < HOURS * 3600)), m
+        assert m["config"]["seed"] == cells[j].seed
+        for u in m["uavs"]:
+            agent = fc_result(procs, f"fc{j}-agent{u['uav_id']}")
+            assert (agent["delivered"], agent["aborted"]) == (u["delivered"], u["aborted"])
+    assert sum(fc_result(procs, f"fc{j}")["delivered"] for j in range(2)) > 0

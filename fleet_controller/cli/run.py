@@ -243,6 +243,9 @@ def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
     for flag in ("web", "dashboard", "record", "geojson"):
         if getattr(args, flag, None):
             raise ConfigError(f"--{flag} shows one FC; it is not supported with --fcs yet")
+    from fleet_controller.runtime.region import cell_live_configs
+
+    cell_live_configs(cfg)  # refuses what one FC's options cannot give several
 
 
 def run(args: argparse.Namespace) -> int:

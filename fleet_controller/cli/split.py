@@ -104,11 +104,28 @@ def mqtt_options(args: argparse.Namespace) -> tuple[str | None, MqttTls | None]:
 
 
 def _live(args: argparse.Namespace, **kw: Any) -> Any:
+    """The run's LiveConfig; with ``--fcs``, the one of FC ``--fc-index``."""
+    from fleet_controller.runtime.region import cell_live_config
     from fleet_controller.runtime.split import live_config
 
     _positive("--speedup", args.speedup)
     sim = config_from_args(args, **({"xi": LIVE_DEFAULT_XI} if args.xi is None else {}))
-    return live_config(sim, hours=args.hours, **kw)
+    if sim.fcs is None and args.fc_index is not None:
+        raise ConfigError(f"--fc-index {args.fc_index} needs --fcs (several FCs)")
+    if sim.fcs is not None and args.fc_index is None:
+        raise ConfigError(f"--fcs {sim.n_fcs}: say which FC this is with --fc-index J")
+    cfg = live_config(sim, hours=args.hours, **kw)
+    return cfg if sim.fcs is None else cell_live_config(cfg, args.fc_index)
+
+
+def _fc_schedule(args: argparse.Namespace) -> Any:
+    """FC ``--fc-index``'s routed orders, or None (the paper's draw for one FC)."""
+    if args.fc_index is None:
+        return None
+    from fleet_controller.core.region import region_orders
+
+    sim = config_from_args(args, **({"xi": LIVE_DEFAULT_XI} if args.xi is None else {}))
+    return region_orders(sim).schedule(args.fc_index)
 
 
 def _with_signals(main: Callable[[asyncio.Event], Awaitable[dict[str, Any]]]) -> dict[str, Any]:
@@ -164,6 +181,7 @@ def run_fc_command(args: argparse.Namespace) -> int:
 
             return await run_fc(
                 cfg,
+                schedule=_fc_schedule(args),
                 mqtt_url=args.mqtt,
                 mqtt_password=password,
                 mqtt_tls=tls,
@@ -222,9 +240,20 @@ def run_agent_command(args: argparse.Namespace) -> int:
     return 1 if result["airborne_at_end"] else 0
 
 
+def _fc_index(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--fc-index",
+        type=int,
+        metavar="J",
+        help="with --fcs: which FC this is (0..N-1; its position, fleet and orders); give "
+        "each FC its own --mqtt prefix",
+    )
+
+
 def _common(p: argparse.ArgumentParser) -> argparse._ArgumentGroup:
     add_config_arguments(p, horizon=False)
     p.set_defaults(xi=None)
+    _fc_index(p)
     g = p.add_argument_group("deployment")
     g.add_argument(
         "--mqtt",

@@ -31,7 +31,14 @@ from fleet_controller.core.region import RegionOrders, cell_configs, region_orde
 from fleet_controller.runtime.clock import ScaledClock
 from fleet_controller.runtime.fleet import LiveConfig, LiveRun, fleet_metrics, open_fleet
 
-__all__ = ["RegionRun", "cell_live_configs", "open_region", "region_metrics", "run_region_live"]
+__all__ = [
+    "RegionRun",
+    "cell_live_config",
+    "cell_live_configs",
+    "open_region",
+    "region_metrics",
+    "run_region_live",
+]
 
 #: CMAC, ArduPilot SITL's home and the emulator's default.
 _DEFAULT_HOME = (-35.363262, 149.165237, 584.0)
@@ -44,8 +51,32 @@ def _suffixed(path: str | None, j: int) -> str | None:
     return str(p.with_name(f"{p.stem}-fc{j}{p.suffix}"))
 
 
+def cell_live_config(config: LiveConfig, j: int) -> LiveConfig:
+    """FC ``j``'s own :class:`LiveConfig`: its cell (seed, fleet) and its home, east and
+    north of ``config.home`` (CMAC by default) by its position. A split deployment runs
+    ``fleet fc`` and the ``fleet agent``\ s of FC ``j`` with it (``--fc-index j``)."""
+    sim = config.sim
+    if sim.fcs is None:
+        if j != 0:
+            raise ConfigError(f"fc index {j!r} needs several fcs; there is one FC (index 0)")
+        return config
+    if isinstance(j, bool) or not isinstance(j, int) or not 0 <= j < sim.n_fcs:
+        raise ConfigError(f"fc index must be in 0..{sim.n_fcs - 1}, got {j!r}")
+    if sim.routing != "nearest":
+        raise ConfigError(
+            f"routing {sim.routing!r} runs in the fast simulator (fleet sim); in the loop "
+            "orders go to the nearest FC (routing nearest)"
+        )
+    home = tuple(config.home) if config.home is not None else _DEFAULT_HOME
+    alt = home[2] if len(home) == 3 else _DEFAULT_HOME[2]
+    east, north = sim.fcs[j]
+    lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
+    return dataclasses.replace(config, sim=cell_configs(sim)[j], home=(lat, lon, alt))
+
+
 def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
-    """One :class:`LiveConfig` per FC: its cell, its home, its own tlog and state files."""
+    """One :class:`LiveConfig` per FC in one process: :func:`cell_live_config`, each with
+    its own tlog (``NAME-fcJ.tlog``) and state directory (``DIR/fcJ``)."""
     sim = config.sim
     if sim.fcs is None:
         return [config]
@@ -54,21 +85,14 @@ def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
             raise ConfigError(f"{name} takes one FC; it is not supported with several fcs yet")
     if config.base_port is not None:
         raise ConfigError("base_port takes one FC; with several fcs ports are picked free")
-    home = tuple(config.home) if config.home is not None else _DEFAULT_HOME
-    alt = home[2] if len(home) == 3 else _DEFAULT_HOME[2]
-    out = []
-    for j, (cell, (east, north)) in enumerate(zip(cell_configs(sim), sim.fcs, strict=True)):
-        lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
-        out.append(
-            dataclasses.replace(
-                config,
-                sim=cell,
-                home=(lat, lon, alt),
-                tlog=_suffixed(config.tlog, j),
-                state_dir=None if config.state_dir is None else f"{config.state_dir}/fc{j}",
-            )
+    return [
+        dataclasses.replace(
+            cell_live_config(config, j),
+            tlog=_suffixed(config.tlog, j),
+            state_dir=None if config.state_dir is None else f"{config.state_dir}/fc{j}",
         )
-    return out
+        for j in range(sim.n_fcs)
+    ]
 
 
 @dataclass

@@ -78,12 +78,14 @@ async def run_fc(
     stop: asyncio.Event | None = None,
     uav_timeout_s: float = 5.0,
     on_start: Any = None,
+    schedule: Any = None,
 ) -> dict[str, Any]:
     """Run the FC over MQTT until the horizon (or ``stop``); return the run's metrics.
 
     ``config.store_path`` and ``config.orders_file`` are used as in ``fleet run``;
     ``speedup`` None means the stored run's (or 1 for a new one). ``mqtt_password`` and
-    ``mqtt_tls`` are :class:`MqttBus`'s ``password`` and ``tls``.
+    ``mqtt_tls`` are :class:`MqttBus`'s ``password`` and ``tls``. ``schedule``: the FC's
+    orders when it is one FC of a region (see :func:`open_fleet`).
     """
     async with open_fleet(
         config,
@@ -94,6 +96,7 @@ async def run_fc(
         client_id=client_id,
         speedup=speedup,
         uav_timeout_s=uav_timeout_s,
+        schedule=schedule,
     ) as run:
         if on_start is not None:
             on_start(run)  # subscribed: from here on the broker keeps what is sent to the FC
