@@ -37,6 +37,7 @@ M = mavlink2
 MSG_HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
 MSG_BATTERY_STATUS = M.MAVLINK_MSG_ID_BATTERY_STATUS
 MSG_AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+MSG_NAMED_VALUE_FLOAT = M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT
 
 _TICK_S = 0.002  # telemetry due within this much of now goes out in the same wake-up
 _PHYSICS_PERIOD_S = 0.1
@@ -366,7 +367,12 @@ class EmulatedFleet:
             return
         vehicle.mav.send(vehicle.build(msg_id))
         self.messages_sent += 1
-        if msg_id == MSG_BATTERY_STATUS:
+        if (
+            msg_id == MSG_BATTERY_STATUS
+            and (vehicle.index, MSG_NAMED_VALUE_FLOAT) not in self._period
+        ):
+            # BATT_SOC rides along with each BATTERY_STATUS, unless asked for as a stream of
+            # its own (SET_MESSAGE_INTERVAL): then once, at its own rate, not twice.
             vehicle.mav.send(vehicle.soc_message())
             self.messages_sent += 1
 

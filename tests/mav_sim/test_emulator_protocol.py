@@ -226,3 +226,39 @@ async def test_gcs_heartbeat_loss_triggers_rtl(udp_ports, gcs_class) -> None:
 
         assert await _in_thread(script) == (True, True, True)
         assert fleet.state(0).mode == "RTL"
+
+
+async def test_batt_soc_comes_once_per_battery_status_or_at_its_own_rate(
+    udp_ports, gcs_class
+) -> None:
+    """BATT_SOC rides along with each BATTERY_STATUS; asked for as a stream of its own
+    (as the controller's link does), it comes at that rate instead, not on top."""
+    cfg = mav_sim.EmulatorConfig(port=udp_ports(1), boot_s=0.0)
+    async with mav_sim.EmulatedFleet(cfg) as fleet:
+
+        def count(n_battery: int) -> tuple[int, int]:
+            gcs = gcs_class(fleet.endpoints[0].pymavlink_url)
+            try:
+                seen = {"BATTERY_STATUS": 0, "NAMED_VALUE_FLOAT": 0}
+                while seen["BATTERY_STATUS"] < n_battery:
+                    msg = gcs.wait(list(seen), sysid=1)
+                    assert msg is not None
+                    seen[msg.get_type()] += 1
+                return seen["BATTERY_STATUS"], seen["NAMED_VALUE_FLOAT"]
+            finally:
+                gcs.close()
+
+        def ask(msg_id: int, interval_us: int) -> int | None:
+            gcs = gcs_class(fleet.endpoints[0].pymavlink_url)
+            try:
+                assert gcs.wait("HEARTBEAT", sysid=1) is not None
+                return gcs.command(1, 511, msg_id, interval_us)
+            finally:
+                gcs.close()
+
+        assert await _in_thread(ask, 147, 20_000) == ACCEPTED  # BATTERY_STATUS at 50 Hz
+        battery, soc = await _in_thread(count, 100)
+        assert abs(soc - battery) <= 3  # one BATT_SOC with each
+        assert await _in_thread(ask, 251, 20_000) == ACCEPTED  # BATT_SOC at 50 Hz as well
+        battery, soc = await _in_thread(count, 100)
+        assert abs(soc - battery) <= 10, (battery, soc)  # its own stream only: not twice
