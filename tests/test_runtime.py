@@ -132,6 +132,44 @@ async def _aborts_at_the_right_soc(clock: VirtualClock) -> None:
     assert all(not v.lost for v in vs)
 
 
+async def test_flying_vehicles_stream_fast_and_slow_down_back_at_the_fc() -> None:
+    """Telemetry at the flight rates from take-off to the landing, then at the ground
+    rates: a fleet that charges does not stream as if it flew (500 vehicles at 50 Hz
+    battery each are 25,000 messages per wall second)."""
+    clock = VirtualClock(300.0)
+    await asyncio.to_thread(clock.run, _rates_follow_the_flight(clock))
+
+
+async def _rates_follow_the_flight(clock: VirtualClock) -> None:
+    sim = SimConfig(uavs=3, tau_min=10.0, seed=2)
+    seen: list[tuple[int, str, float]] = []
+
+    def spy(vs: list[FakeVehicle]) -> None:
+        for v in vs:
+            real = v.set_telemetry_rate
+
+            async def record(kind: str, rate_hz: float, v=v, real=real) -> None:
+                seen.append((v.uav_id, kind, rate_hz))
+                await real(kind, rate_hz)
+
+            v.set_telemetry_rate = record  # type: ignore[method-assign]
+
+    m, vs = await fake_run(
+        sim, hours=1.0, clock=clock, speedup=300.0, prepare=spy, flight_rates_hz=(40.0, 8.0)
+    )
+    assert m["delivered"] >= 1
+    # 300x: back at the FC a battery sample per 30 sim s is 10 Hz; position, status 1 Hz
+    landed = 0
+    for v in vs:
+        battery = [r for u, k, r in seen if u == v.uav_id and k == "battery"]
+        others = {r for u, k, r in seen if u == v.uav_id and k != "battery"}
+        assert battery[::2] == [40.0] * len(battery[::2]), battery  # each take-off
+        assert battery[1::2] == [10.0] * len(battery[1::2]), battery  # each landing
+        assert others <= {8.0, 1.0}, others
+        landed += len(battery[1::2])
+    assert landed >= 1, seen  # a flight ended at the FC during the run
+
+
 async def test_a_lost_bid_never_makes_two_uavs_take_one_order() -> None:
     sim = SimConfig(uavs=6, tau_min=4.0, seed=5, xi=0.55)
     bus = TapBus(drop_bid_every=3)

@@ -34,14 +34,15 @@ def home_arg(text: str) -> tuple[float, ...]:
     return parts
 
 
-def pair_arg(option: str) -> Callable[[str], tuple[float, float]]:
-    """An argparse type for ``option LOW,HIGH``: two numbers, or a usage error naming it."""
+def pair_arg(option: str, form: str = "LOW,HIGH") -> Callable[[str], tuple[float, float]]:
+    """An argparse type for ``option LOW,HIGH`` (or another ``form`` of two numbers): two
+    numbers, or a usage error naming the option."""
 
     def parse(text: str) -> tuple[float, float]:
         try:
             low, high = (float(x) for x in text.split(","))
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{option} must be LOW,HIGH, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"{option} must be {form}, got {text!r}") from None
         return low, high
 
     return parse

@@ -17,6 +17,7 @@ from fleet_controller.cli.linkopts import (
     add_signing_arguments,
     check_backend_tlog,
     home_arg,
+    pair_arg,
     signing_from_args,
 )
 from fleet_controller.cli.sim import add_config_arguments, config_from_args, format_summary
@@ -68,6 +69,7 @@ def _live_config(args: argparse.Namespace) -> LiveConfig:
         signing_key=key,
         signing_state_path=state_path,
         vehicle_backend=args.vehicle_backend,
+        flight_rates_hz=args.flight_rates,
     )
 
 
@@ -350,6 +352,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     r.add_argument(
         "--bid-window", type=float, default=0.5, metavar="S", help="wall seconds per auction"
+    )
+    r.add_argument(
+        "--flight-rates",
+        type=pair_arg("--flight-rates", "BATT,POS"),
+        metavar="BATT,POS",
+        help="telemetry asked of a flying vehicle, Hz wall clock (battery; position and "
+        "status); lower them for large fleets (default 50,20)",
     )
     r.add_argument("--state-dir", metavar="DIR", help="save/resume each agent's policy here")
     r.add_argument("--orders-file", metavar="FILE", help="JSON lines of extra orders (tailed)")

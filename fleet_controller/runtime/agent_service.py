@@ -130,6 +130,12 @@ class AgentService:
         The policy is saved here after every update and loaded at start.
     status_period_s : float, default 1
         Wall-clock period of status messages (also on every change).
+    flight_rates_hz : (float, float), default (50, 20)
+        Telemetry asked of the vehicle for a flight (battery; position and status, Hz wall
+        clock), from take-off to the landing at the FC.
+    ground_rates_hz : (float, float), optional
+        What it is asked for back at the FC; default: a battery sample per 30 sim s (2 to
+        10 Hz, as the MAVLink link starts its streams) and position and status at 1 Hz.
     mission_limits : MissionLimits, optional
         Deadlines and progress rules of each flight phase (:mod:`fleet_controller.core.mission`).
     status_lag_wall_s : float, default 3
@@ -153,6 +159,7 @@ class AgentService:
         state_path: str | Path | None = None,
         status_period_s: float = 1.0,
         flight_rates_hz: tuple[float, float] = (50.0, 20.0),
+        ground_rates_hz: tuple[float, float] | None = None,
         on_change: Callable[[AgentService], None] | None = None,
         mission_limits: MissionLimits | None = None,
         status_lag_wall_s: float = 3.0,
@@ -180,6 +187,10 @@ class AgentService:
         self._reported = False  # the current attempt's outcome is reported
         self.status_period_s = status_period_s
         self.flight_rates_hz = flight_rates_hz
+        self.ground_rates_hz = ground_rates_hz or (
+            max(2.0, min(10.0, clock.speedup / 30.0)),
+            1.0,
+        )
         self.on_change = on_change
         self.mission_limits = mission_limits if mission_limits is not None else MissionLimits()
         self.status_lag_wall_s = status_lag_wall_s
@@ -709,12 +720,20 @@ class AgentService:
 
     async def _flight_rates(self) -> None:
         """Telemetry at the rates a flight needs (best effort)."""
+        await self._rates(self.flight_rates_hz)
+
+    async def _ground_rates(self) -> None:
+        """Back at the FC: telemetry at the rates of a vehicle that charges (best effort),
+        so that a large fleet on the ground does not stream as if it flew."""
+        await self._rates(self.ground_rates_hz)
+
+    async def _rates(self, rates: tuple[float, float]) -> None:
         v = self.vehicle
         with contextlib.suppress(LinkError):
-            await v.set_telemetry_rate("battery", self.flight_rates_hz[0])
-            await v.set_telemetry_rate("position", self.flight_rates_hz[1])
+            await v.set_telemetry_rate("battery", rates[0])
+            await v.set_telemetry_rate("position", rates[1])
         with contextlib.suppress(LinkError, ValueError):
-            await v.set_telemetry_rate("status", self.flight_rates_hz[1])
+            await v.set_telemetry_rate("status", rates[1])
 
     async def _take_off(self, award: Award) -> MissionEvent:
         """Arm and climb to the cruise altitude; the goto waits until the vehicle is there
@@ -962,6 +981,7 @@ class AgentService:
         self.current_order = None
         self.current_bid = None
         self._changed()
+        await self._ground_rates()
 
     async def _make_safe(self) -> None:
         """After a failed take-off at the FC: on the ground and disarmed."""
@@ -973,6 +993,7 @@ class AgentService:
                 await self._rtl()
             await self._watch(self._watcher(Phase.LANDING, check_modes=False))
         await self._disarm()
+        await self._ground_rates()
 
     async def _watch(self, w: PhaseWatcher) -> MissionEvent:
         """Feed ``w`` every sample (and wake it when it asks) until the phase ends."""

@@ -73,6 +73,11 @@ log = logging.getLogger("fleet_controller.runtime.fleet")
 #: command latency would make it fall short (Sec. 5.3 studies 0.55-0.7 as safety margins).
 LIVE_DEFAULT_XI = 0.55
 
+#: What a flying vehicle is asked to send (battery and position/status, Hz wall clock):
+#: at 200x a battery sample every 4 sim s, and the agents predict the abort and the
+#: arrival between samples.
+FLIGHT_RATES_HZ = (50.0, 20.0)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LiveConfig:
@@ -96,6 +101,9 @@ class LiveConfig:
     signing_state_path: str | None = None
     vehicle_backend: str = "mavlink"
     land_timeout_s: float = 60.0
+    #: telemetry a flying vehicle is asked for (battery, position and status Hz, wall
+    #: clock); None: :data:`FLIGHT_RATES_HZ` (see :func:`flight_rates`)
+    flight_rates_hz: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("hours", "speedup", "cruise_alt_m", "bid_window_s", "land_timeout_s"):
@@ -133,6 +141,18 @@ class LiveConfig:
                 f"--orders-file {self.orders_file!r}: no such file (create it, even empty, "
                 "before the run: it is tailed for new lines)"
             )
+        if self.flight_rates_hz is not None:
+            rates = tuple(self.flight_rates_hz)
+            if len(rates) != 2:
+                raise ConfigError(
+                    f"flight_rates_hz must be (battery, position) Hz, got {self.flight_rates_hz!r}"
+                )
+            for name, v in zip(("battery", "position"), rates, strict=True):
+                try:
+                    check_number(f"flight rate ({name})", v, lo=1.0, hi=100.0)
+                except ValueError as exc:
+                    raise ConfigError(str(exc)) from None
+            object.__setattr__(self, "flight_rates_hz", (float(rates[0]), float(rates[1])))
         object.__setattr__(self, "sim", self.sim.replace(weeks=self.hours / 168.0))
 
     @property
@@ -452,6 +472,7 @@ async def _open_fleet(
                     v,
                     bus,
                     clock,
+                    flight_rates_hz=config.flight_rates_hz or FLIGHT_RATES_HZ,
                     cruise_alt_m=config.cruise_alt_m,
                     delivery_radius_m=sim.delivery_radius_m,
                     state_path=None if state_dir is None else state_dir / f"uav-{uid:02d}.json",
