@@ -257,3 +257,27 @@ def test_fleet_run_refuses_what_several_fcs_cannot_do_yet(extra, match) -> None:
         check=False,
     )
     assert out.returncode == 2 and match in out.stderr, out.stderr
+
+
+@pytest.mark.network
+@pytest.mark.asyncio
+async def test_a_region_in_two_processes_gives_one_record() -> None:
+    """``processes=2``: each FC with its fleet in its own process, on one clock; the
+    parent merges what each did into the region's record."""
+    from fleet_controller.runtime.fleet import LiveConfig
+    from fleet_controller.runtime.region import run_region_live
+
+    sim = SimConfig.from_mapping({"fcs": 2, "uavs": 2, "tau_min": 8.0, "seed": 5})
+    cfg = LiveConfig(sim=sim, hours=0.3, speedup=100.0)
+    record = await run_region_live(cfg, processes=2)
+    orders = region_orders(cfg.sim)
+    assert [f["fc"] for f in record["fcs"]] == [0, 1]
+    for j, f in enumerate(record["fcs"]):
+        arrivals = orders.schedule(j)[0]  # every order before the horizon, none after
+        assert f["orders"] == int(np.count_nonzero(arrivals < 0.3 * 3600))
+        assert f["uavs"] == 2
+    assert record["orders"] == sum(f["orders"] for f in record["fcs"])
+    assert len(record["uavs"]) == 4 and record["airborne_at_end"] == []
+    assert record["stopped_early"] is False
+    with pytest.raises(ConfigError, match="processes must be a whole number >= 1, got 0"):
+        await run_region_live(cfg, processes=0)

@@ -211,7 +211,7 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
         metrics: dict[str, Any] | None = None
         try:
             if cfg.sim.fcs is not None:
-                metrics = await _run_region(cfg, stop, holder)
+                metrics = await _run_region(cfg, stop, holder, args.processes)
             else:
                 metrics = await run_live(cfg, stop=stop, on_start=started)
             return metrics
@@ -228,11 +228,18 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
 
 
 async def _run_region(
-    cfg: LiveConfig, stop: asyncio.Event, holder: dict[str, Any]
+    cfg: LiveConfig, stop: asyncio.Event, holder: dict[str, Any], processes: int
 ) -> dict[str, Any]:
     """Several FCs (``--fcs``): one fleet each, on one clock; the region's record."""
-    from fleet_controller.runtime.region import open_region, region_metrics
+    from fleet_controller.runtime.region import open_region, region_metrics, run_region_live
 
+    if processes > 1:  # no progress line: the FCs run in the other processes
+        print(
+            f"fleet run: {cfg.sim.n_fcs} FCs in {min(processes, cfg.sim.n_fcs)} processes",
+            file=sys.stderr,
+            flush=True,
+        )
+        return await run_region_live(cfg, stop=stop, processes=processes)
     async with open_region(cfg) as region:
         holder["run"] = region
         await region.wait(stop)
@@ -240,7 +247,11 @@ async def _run_region(
 
 
 def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
+    if args.processes < 1:
+        raise ConfigError(f"--processes must be >= 1, got {args.processes}")
     if cfg.sim.fcs is None:
+        if args.processes != 1:
+            raise ConfigError(f"--processes {args.processes} spreads FCs: it needs --fcs")
         return
     for flag in ("web", "dashboard", "record", "geojson"):
         if getattr(args, flag, None):
@@ -352,6 +363,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     r.add_argument(
         "--bid-window", type=float, default=0.5, metavar="S", help="wall seconds per auction"
+    )
+    r.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        metavar="P",
+        help="with --fcs: run the FCs in P processes (FC j in process j mod P), each with "
+        "its fleets' emulators; for large regions, one per core",
     )
     r.add_argument(
         "--flight-rates",

@@ -17,8 +17,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import multiprocessing
+import queue
+import signal
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,9 +35,11 @@ from fleet_controller.runtime.clock import ScaledClock
 from fleet_controller.runtime.fleet import LiveConfig, LiveRun, fleet_metrics, open_fleet
 
 __all__ = [
+    "FcOutcome",
     "RegionRun",
     "cell_live_config",
     "cell_live_configs",
+    "merge_outcomes",
     "open_region",
     "region_metrics",
     "run_region_live",
@@ -54,7 +59,7 @@ def _suffixed(path: str | None, j: int) -> str | None:
 def cell_live_config(config: LiveConfig, j: int) -> LiveConfig:
     """FC ``j``'s own :class:`LiveConfig`: its cell (seed, fleet) and its home, east and
     north of ``config.home`` (CMAC by default) by its position. A split deployment runs
-    ``fleet fc`` and the ``fleet agent``\ s of FC ``j`` with it (``--fc-index j``)."""
+    ``fleet fc`` and the ``fleet agent`` processes of FC ``j`` with it (``--fc-index j``)."""
     sim = config.sim
     if sim.fcs is None:
         if j != 0:
@@ -97,12 +102,14 @@ def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
 
 @dataclass
 class RegionRun:
-    """A running region: its FCs' runs (``runs[j]`` is FC ``j``) and the routed orders."""
+    """A running region: its FCs' runs (``runs[k]`` is FC ``indices[k]``) and the routed
+    orders."""
 
     config: LiveConfig
     orders: RegionOrders
     runs: list[LiveRun] = field(default_factory=list)
     clock: ScaledClock | None = None
+    indices: list[int] = field(default_factory=list)  #: the FC index of each run
     _started_perf: float = field(default_factory=time.perf_counter)
 
     async def wait(self, stop: asyncio.Event | None = None) -> None:
@@ -111,44 +118,84 @@ class RegionRun:
 
 
 @contextlib.asynccontextmanager
-async def open_region(config: LiveConfig, **kwargs: Any) -> AsyncIterator[RegionRun]:
-    """Start every FC of ``config.sim.fcs`` (each an :func:`open_fleet`) and yield them.
+async def open_region(
+    config: LiveConfig,
+    *,
+    fcs: Sequence[int] | None = None,
+    clock: ScaledClock | None = None,
+    **kwargs: Any,
+) -> AsyncIterator[RegionRun]:
+    """Start the FCs of ``config.sim.fcs`` (each an :func:`open_fleet`) and yield them.
 
-    ``kwargs`` go to each :func:`open_fleet` (not ``clock``, ``schedule``: the region's).
-    On exit every FC stops and brings its vehicles home, the last started first.
+    ``fcs``: the indices of the FCs to run here (default all; the others run elsewhere,
+    :func:`run_region_live` with ``processes``). ``clock``: the region's clock (default a
+    new :class:`ScaledClock`). ``kwargs`` go to each :func:`open_fleet`. On exit every FC
+    stops and brings its vehicles home, the last started first.
     """
     if config.sim.fcs is None:
         raise ConfigError("open_region needs sim.fcs (FC positions); one FC is open_fleet")
-    for name in ("clock", "schedule", "vehicles", "bus", "mavlink_url"):
+    for name in ("schedule", "vehicles", "bus", "mavlink_url"):
         if name in kwargs:
             raise ConfigError(f"open_region picks {name} for each FC itself")
     orders = region_orders(config.sim)
-    region = RegionRun(config, orders, clock=ScaledClock(config.speedup))
+    region = RegionRun(config, orders, clock=clock or ScaledClock(config.speedup))
+    cells = cell_live_configs(config)
+    wanted = range(len(cells)) if fcs is None else fcs
     async with AsyncExitStack() as stack:
-        for j, cell in enumerate(cell_live_configs(config)):
+        for j in wanted:
             run = await stack.enter_async_context(
-                open_fleet(cell, clock=region.clock, schedule=orders.schedule(j), **kwargs)
+                open_fleet(cells[j], clock=region.clock, schedule=orders.schedule(j), **kwargs)
             )
             region.runs.append(run)
+            region.indices.append(j)
         yield region
+
+
+@dataclass(frozen=True, slots=True)
+class FcOutcome:
+    """What one FC of a region did: its record and raw times (picklable, for merging)."""
+
+    fc: int
+    metrics: dict[str, Any]
+    delivery_times_s: list[float]
+    pending_arrivals_s: list[float]
+
+    @classmethod
+    def of(cls, j: int, run: LiveRun) -> FcOutcome:
+        """FC ``j``'s outcome from its finished run."""
+        assert run.fc is not None
+        return cls(j, fleet_metrics(run), run.fc.delivery_times_s(), run.fc.pending_arrivals())
 
 
 def region_metrics(region: RegionRun) -> dict[str, Any]:
     """The region's record: every FC's ``fleet_metrics`` merged, and ``fcs`` per FC."""
-    sim = region.config.sim
+    outcomes = [FcOutcome.of(j, r) for j, r in zip(region.indices, region.runs, strict=True)]
+    return merge_outcomes(
+        region.config, outcomes, region.orders, time.perf_counter() - region._started_perf
+    )
+
+
+def merge_outcomes(
+    config: LiveConfig, outcomes: Sequence[FcOutcome], orders: RegionOrders, wall_s: float
+) -> dict[str, Any]:
+    """The region's record from every FC's :class:`FcOutcome` (in any order)."""
+    sim = config.sim
     assert sim.fcs is not None
-    cells = [fleet_metrics(r) for r in region.runs]
+    outcomes = sorted(outcomes, key=lambda o: o.fc)
+    if [o.fc for o in outcomes] != list(range(sim.n_fcs)):
+        raise ValueError(f"outcomes of FCs {[o.fc for o in outcomes]}, not of all {sim.n_fcs}")
+    cells = [o.metrics for o in outcomes]
     conf = sim.to_dict()
-    conf["speedup"] = region.config.speedup
-    conf["autopilot"] = region.config.autopilot
+    conf["speedup"] = config.speedup
+    conf["autopilot"] = config.autopilot
     record = summarize_region(
         fcs=sim.fcs,
         cells=cells,
-        delivery_times_s=[r.fc.delivery_times_s() for r in region.runs if r.fc is not None],
-        pending_arrivals_s=[r.fc.pending_arrivals() for r in region.runs if r.fc is not None],
-        placed_here=region.orders.placed_counts(),
+        delivery_times_s=[o.delivery_times_s for o in outcomes],
+        pending_arrivals_s=[o.pending_arrivals_s for o in outcomes],
+        placed_here=orders.placed_counts(),
         horizon_s=max(c["sim_hours"] for c in cells) * 3600.0,
-        wall_s=time.perf_counter() - region._started_perf,
+        wall_s=wall_s,
         config=conf,
     )
     for key in ("late_slots", "rejected_orders"):
@@ -161,9 +208,111 @@ def region_metrics(region: RegionRun) -> dict[str, Any]:
 
 
 async def run_region_live(
-    config: LiveConfig, *, stop: asyncio.Event | None = None, **kwargs: Any
+    config: LiveConfig,
+    *,
+    stop: asyncio.Event | None = None,
+    processes: int = 1,
+    **kwargs: Any,
 ) -> dict[str, Any]:
-    """Run every FC of the region until its horizon (or ``stop``); the region's record."""
-    async with open_region(config, **kwargs) as region:
-        await region.wait(stop)
-    return region_metrics(region)
+    """Run every FC of the region until its horizon (or ``stop``); the region's record.
+
+    ``processes`` > 1 spreads the FCs over that many processes (FC ``j`` in process
+    ``j % processes``), each with its FCs' emulators and services in one event loop, all
+    on one clock (the same origin on the wall clock): a large region uses every core.
+    """
+    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+        raise ConfigError(f"processes must be a whole number >= 1, got {processes!r}")
+    n = config.sim.n_fcs
+    if processes == 1 or n == 1:
+        async with open_region(config, **kwargs) as region:
+            await region.wait(stop)
+        return region_metrics(region)
+    started = time.perf_counter()
+    ctx = multiprocessing.get_context("spawn")
+    halt = ctx.Event()
+    results = ctx.Queue()
+    origin = time.time()
+    groups = [list(range(k, n, processes)) for k in range(min(processes, n))]
+    workers = [
+        ctx.Process(
+            target=_region_worker,
+            args=(config, group, origin, halt, results, kwargs),
+            name=f"fleet-region-{k}",
+            daemon=True,
+        )
+        for k, group in enumerate(groups)
+    ]
+    for w in workers:
+        w.start()
+    outcomes: list[FcOutcome] = []
+    errors: list[str] = []
+    try:
+        while len(outcomes) + len(errors) < n and any(w.is_alive() for w in workers):
+            if stop is not None and stop.is_set():
+                halt.set()
+            got = await asyncio.to_thread(_get, results, 0.2)
+            if isinstance(got, FcOutcome):
+                outcomes.append(got)
+            elif got is not None:
+                errors.append(got)
+        while len(outcomes) + len(errors) < n:  # what the last workers sent as they ended
+            got = await asyncio.to_thread(_get, results, 1.0)
+            if got is None:
+                break
+            (outcomes if isinstance(got, FcOutcome) else errors).append(got)
+    finally:
+        halt.set()
+        for w in workers:
+            await asyncio.to_thread(w.join, config.land_timeout_s + 30.0)
+            if w.is_alive():
+                w.kill()
+    if errors or len(outcomes) != n:
+        raise RuntimeError(
+            f"{n - len(outcomes)} of {n} FCs did not finish: " + "; ".join(errors or ["died"])
+        )
+    return merge_outcomes(
+        config, outcomes, region_orders(config.sim), time.perf_counter() - started
+    )
+
+
+def _get(q: Any, timeout_s: float) -> Any:
+    try:
+        return q.get(timeout=timeout_s)
+    except queue.Empty:
+        return None
+
+
+def _region_worker(
+    config: LiveConfig,
+    fcs: list[int],
+    origin: float,
+    halt: Any,
+    results: Any,
+    kwargs: dict[str, Any],
+) -> None:
+    """One process of a region: FCs ``fcs``; each FC's outcome (or error text) to
+    ``results``. The parent stops it with ``halt``, never with a signal."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent asks, with ``halt``
+
+    async def main() -> None:
+        stop = asyncio.Event()
+
+        async def watch() -> None:
+            while not halt.is_set():
+                await asyncio.sleep(0.2)
+            stop.set()
+
+        clock = ScaledClock(config.speedup, origin=origin, time_fn=time.time)
+        watcher = asyncio.create_task(watch())
+        try:
+            async with open_region(config, fcs=fcs, clock=clock, **kwargs) as region:
+                await region.wait(stop)
+        finally:
+            watcher.cancel()
+        for j, run in zip(region.indices, region.runs, strict=True):
+            results.put(FcOutcome.of(j, run))
+
+    try:
+        asyncio.run(main())
+    except BaseException as exc:  # the parent reports it; nothing is lost silently
+        results.put(f"FCs {fcs}: {exc!r}")
