@@ -9,7 +9,7 @@ from typing import Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.sim import add_config_arguments, config_from_args
-from fleet_controller.core.config import PRESETS
+from fleet_controller.core.config import PRESETS, ROUTINGS
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.experiments.sweep import SweepSpec, parse_filter, parse_grid_values, run_sweep
 
@@ -23,6 +23,13 @@ _GRID_FLAGS = {
     "weeks": ("weeks", "W,...", "operation periods (weeks)"),
     "xi": ("xi", "X,...", "abort fractions"),
     "preset": ("preset", "P,...", f"presets ({', '.join(sorted(PRESETS))})"),
+    "fcs": (
+        "fcs",
+        "N,...",
+        "numbers of FCs: N on a square grid --fc-spacing apart, each with --uavs UAVs and its "
+        "own orders every --tau (1: the paper's one FC)",
+    ),
+    "routing": ("routing", "R,...", f"which FC takes an order ({', '.join(ROUTINGS)})"),
 }
 
 
@@ -46,6 +53,9 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
         if not sep:
             raise ConfigError(f"--grid wants FIELD=V1,V2,..., got {item!r}")
         add(name.strip(), text)
+    spacing = None
+    if "fcs" in grid:  # the spacing of the grid's FCs; without --fcs it is the base's
+        spacing, plain.fc_spacing = args.fc_spacing, None
     base = config_from_args(plain)
     pf = parse_filter(args.policies_from) if args.policies_from else None
     match = tuple(m.strip() for m in args.match.split(",") if m.strip())
@@ -57,6 +67,7 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
         save_policies=args.save_policies,
         policies_from=pf,
         match=match,
+        fc_spacing_m=spacing,
     )
 
 

@@ -20,6 +20,7 @@ from typing import Any, TextIO
 from fleet_controller.core.config import SimConfig
 from fleet_controller.experiments.records import SCHEMA_VERSION, flatten_config, metric_columns
 from fleet_controller.sim import Simulation
+from fleet_controller.sim.region import run_region
 
 __all__ = ["Outcome", "Progress", "Trial", "execute", "run_dask", "run_local"]
 
@@ -53,7 +54,8 @@ def execute(trial: Trial) -> Outcome:
     """Run one trial and build its record row (never raises: errors come back as text)."""
     try:
         cpu0 = time.thread_time()
-        result = Simulation(trial.config).run()
+        cfg = trial.config
+        result = Simulation(cfg).run() if cfg.fcs is None else run_region(cfg)
         cpu = time.thread_time() - cpu0
         m = result.metrics
         row: dict[str, Any] = {"trial_key": trial.key, "phase": trial.phase, "run": trial.run}

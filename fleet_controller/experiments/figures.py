@@ -11,7 +11,7 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
-from matplotlib.ticker import FuncFormatter, NullFormatter
+from matplotlib.ticker import FuncFormatter, NullFormatter, NullLocator
 
 from fleet_controller.core.policy import LinearSvmPolicy
 from fleet_controller.sim.artefacts import FleetPolicies
@@ -22,8 +22,14 @@ __all__ = [
     "aborted_pct",
     "accuracy_figure",
     "backlog_figure",
+    "delivered_share_pct",
     "delivered_vs_time_figure",
+    "fc_delivered_shares_pct",
+    "fc_loads",
+    "fcs_figure",
+    "load_per_fc_figure",
     "mean_ci95",
+    "per_fc_values",
     "save",
     "soh_heatmap_figure",
     "soh_of_winner",
@@ -319,4 +325,126 @@ def soh_heatmap_figure(grid: np.ndarray, n_runs: int, tau: float) -> Figure:
         f"{n_runs} runs)",
         fontsize=10,
     )
+    return fig
+
+
+# -- several fulfilment centres ----------------------------------------------------------
+
+
+def delivered_share_pct(row: Row) -> float:
+    """Delivered orders as % of the orders placed (the whole region's with several FCs)."""
+    return 100.0 * row["delivered"] / row["orders"] if row["orders"] else math.nan
+
+
+def per_fc_values(row: Row, column: str, whole: str) -> list[float]:
+    """A record's ``fc_*`` column as floats (NaN for null); one FC: ``[row[whole]]``."""
+    v = row.get(column)
+    return [float(row[whole])] if v is None else [math.nan if x is None else float(x) for x in v]
+
+
+def fc_loads(row: Row) -> list[float]:
+    """Orders routed to each FC over the mean per FC of that trial (1: an even load)."""
+    orders = per_fc_values(row, "fc_orders", "orders")
+    mean = sum(orders) / len(orders) if orders else 0.0
+    return [o / mean for o in orders] if mean > 0 else []
+
+
+def fc_delivered_shares_pct(row: Row) -> list[float]:
+    """Each FC's delivered orders as % of the orders routed to it (NaN for none)."""
+    orders = per_fc_values(row, "fc_orders", "orders")
+    delivered = per_fc_values(row, "fc_delivered", "delivered")
+    return [100.0 * d / o if o else math.nan for d, o in zip(delivered, orders, strict=True)]
+
+
+def _finite(values: Sequence[float | None]) -> list[float]:
+    return [float(v) for v in values if v is not None and math.isfinite(v)]
+
+
+def _fcs_axis(ax: Any, ns: Sequence[int]) -> None:
+    ax.set_xscale("log")
+    ax.set_xticks(list(ns), [str(n) for n in ns])
+    ax.xaxis.set_minor_locator(NullLocator())
+    ax.set_xlim(min(ns) / 1.4, max(ns) * 1.4)
+    ax.set_xlabel("fulfilment centres")
+    ax.grid(alpha=0.3, which="major")
+
+
+def fcs_figure(series: Sequence[tuple[str, Mapping[int, Sequence[Row]]]], title: str) -> Figure:
+    """Delivered share and median delivery time against the number of FCs: one line per
+    series (``(label, {n_fcs: runs})``), the mean over runs with its 95% t-interval."""
+    fig = Figure(figsize=(10, 3.9))
+    ax_share, ax_time = fig.subplots(1, 2)
+    ns = sorted({n for _, points in series for n in points})
+    k = len(series)
+    measures = (
+        (ax_share, delivered_share_pct),
+        (ax_time, lambda r: r["delivery_time_median_min"]),
+    )
+    for j, (label, points) in enumerate(series):
+        shift = 1.0 + 0.025 * (j - (k - 1) / 2)  # side by side on the log axis
+        for ax, measure in measures:
+            xs, means, halves = [], [], []
+            for n in sorted(points):
+                v = _finite([measure(r) for r in points[n]])
+                if not v:
+                    continue
+                mean, half = mean_ci95(np.array(v, dtype=float)[:, None])
+                xs.append(n * shift)
+                means.append(float(mean[0]))
+                halves.append(float(half[0]))
+            if xs:
+                ax.errorbar(xs, means, yerr=halves, color=f"C{j % 10}", marker="o", ms=4,
+                            lw=1.2, capsize=3, label=label)  # fmt: skip
+    for ax in (ax_share, ax_time):
+        _fcs_axis(ax, ns)
+    ax_share.set_ylabel("delivered (% of orders)")
+    ax_time.set_ylabel("median delivery time (min)")
+    runs = [r for _, points in series for v in points.values() for r in v]
+    times = _finite([r["delivery_time_median_min"] for r in runs])
+    if times and min(times) > 0 and max(times) / min(times) > 30:
+        ax_time.set_yscale("log")
+        ax_time.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax_time.set_ylabel("median delivery time (min, log scale)")
+    ax_share.legend(fontsize=7, loc="best")
+    fig.suptitle(f"{title} (mean, 95% CI over runs)", fontsize=10)
+    return fig
+
+
+def load_per_fc_figure(groups: Mapping[str, Mapping[int, Sequence[Row]]], title: str) -> Figure:
+    """Load per FC: each FC's orders over its trial's mean per FC, and each FC's delivered
+    share, pooled over FCs and runs; a box per number of FCs and group (e.g. routing)."""
+    fig = Figure(figsize=(10, 3.9))
+    ax_load, ax_share = fig.subplots(1, 2)
+    ns = sorted({n for by_n in groups.values() for n in by_n})
+    width = 0.8 / max(len(groups), 1)
+    for j, (_, by_n) in enumerate(groups.items()):
+        for ax, measure in ((ax_load, fc_loads), (ax_share, fc_delivered_shares_pct)):
+            data, pos = [], []
+            for i, n in enumerate(ns):
+                v = _finite([x for r in by_n.get(n, []) for x in measure(r)])
+                if v:
+                    data.append(v)
+                    pos.append(_slot_x(i, j, len(groups), width))
+            if not data:
+                continue
+            bp = ax.boxplot(data, positions=pos, widths=width * 0.9, patch_artist=True,
+                            manage_ticks=False, flierprops={"markersize": 2})  # fmt: skip
+            for patch in bp["boxes"]:
+                patch.set_facecolor(f"C{j % 10}")
+                patch.set_alpha(0.6)
+    for ax in (ax_load, ax_share):
+        ax.set_xticks(range(len(ns)), [str(n) for n in ns])
+        ax.set_xlabel("fulfilment centres")
+        ax.grid(alpha=0.3, axis="y")
+    ax_load.axhline(1.0, color="black", lw=0.6, ls=":")
+    ax_load.set_ylabel("orders per FC / the trial's mean per FC")
+    ax_share.set_ylabel("delivered (% of the FC's orders)")
+    ax_load.legend(
+        handles=[
+            Patch(facecolor=f"C{j % 10}", alpha=0.6, label=label) for j, label in enumerate(groups)
+        ],
+        fontsize=7,
+        loc="best",
+    )
+    fig.suptitle(f"{title} (every FC of every run)", fontsize=10)
     return fig

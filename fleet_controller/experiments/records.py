@@ -9,6 +9,13 @@ Layout of a sweep directory::
 A record file only appears once complete (written to a temporary name, flushed to disk,
 then renamed), and a trial's policy file is written before its record, so a record on
 disk means that trial is finished. That is what makes a sweep resumable.
+
+Several fulfilment centres (``SimConfig.fcs``): the ``fcs`` column holds the positions
+flattened, ``[east_0, north_0, east_1, north_1, ...]``, ``n_fcs`` their number, and the
+``fc_*`` columns one value per FC, in that order (null for one FC, whose record is the
+paper's). Files written before these columns existed read back with ``n_fcs = 1`` and
+null ``fc_*``: the new columns changed no old record's meaning, so ``SCHEMA_VERSION`` (and
+with it every trial key) is unchanged.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from fleet_controller.core.config import SimConfig
 __all__ = [
     "NONDETERMINISTIC_COLUMNS",
     "SCHEMA_VERSION",
+    "fc_positions",
     "load_records",
     "record_schema",
     "write_atomic",
@@ -60,7 +68,8 @@ def _arrow_type(hint: Any) -> pa.DataType:
 
 
 def config_columns() -> list[tuple[str, pa.DataType]]:
-    """Columns for every :class:`SimConfig` field (``energy`` flattened to ``energy_*``)."""
+    """Columns for every :class:`SimConfig` field (``energy`` flattened to ``energy_*``,
+    ``fcs`` to a flat list of coordinates), then ``n_fcs``."""
     cols: list[tuple[str, pa.DataType]] = []
     for name, hint in typing.get_type_hints(SimConfig).items():
         if hint is energy.EnergyParams:
@@ -68,6 +77,7 @@ def config_columns() -> list[tuple[str, pa.DataType]]:
                 cols.append((f"energy_{ename}", _arrow_type(ehint)))
         else:
             cols.append((name, _arrow_type(hint)))
+    cols.append(("n_fcs", pa.int64()))
     return cols
 
 
@@ -85,7 +95,24 @@ _METRIC_COLUMNS: list[tuple[str, pa.DataType]] = [
     ("uav_delivered", pa.list_(pa.int64())),
     ("uav_aborted", pa.list_(pa.int64())),
     ("uav_state", pa.list_(pa.string())),
+    # one value per FC with several FCs (null with one): see the module docstring
+    ("fc_placed", pa.list_(pa.int64())),
+    ("fc_orders", pa.list_(pa.int64())),
+    ("fc_delivered", pa.list_(pa.int64())),
+    ("fc_aborted", pa.list_(pa.int64())),
+    ("fc_pending", pa.list_(pa.int64())),
+    ("fc_delivery_time_median_min", _F64_LIST),
 ]
+
+#: ``fc_*`` column -> key of a per-FC record (``metrics["fcs"]``).
+_FC_COLUMNS = {
+    "fc_placed": "placed_here",
+    "fc_orders": "orders",
+    "fc_delivered": "delivered",
+    "fc_aborted": "aborted",
+    "fc_pending": "pending",
+    "fc_delivery_time_median_min": "delivery_time_median_min",
+}
 
 
 def record_schema() -> pa.Schema:
@@ -106,23 +133,42 @@ def record_schema() -> pa.Schema:
 
 
 def flatten_config(config: Mapping[str, Any]) -> dict[str, Any]:
-    """A config dict (as in ``metrics["config"]``) with ``energy`` spread into columns."""
+    """A config dict (as in ``metrics["config"]``) with ``energy`` spread into columns,
+    ``fcs`` flattened to ``[e0, n0, e1, n1, ...]`` and ``n_fcs`` added."""
     out = {k: v for k, v in config.items() if k != "energy"}
     e = config["energy"]
     if not isinstance(e, Mapping):  # an EnergyParams object
         e = {name: getattr(e, name) for name in typing.get_type_hints(energy.EnergyParams)}
     for k, v in e.items():
         out[f"energy_{k}"] = v
+    fcs = config.get("fcs")
+    out["fcs"] = None if fcs is None else [float(x) for p in fcs for x in p]
+    out["n_fcs"] = 1 if fcs is None else len(fcs)
     return out
+
+
+def fc_positions(row: Mapping[str, Any]) -> list[tuple[float, float]] | None:
+    """A record's FC positions ``[(east_m, north_m), ...]`` (``None``: the paper's one FC)."""
+    flat = row.get("fcs")
+    if flat is None:
+        return None
+    return [(float(flat[i]), float(flat[i + 1])) for i in range(0, len(flat), 2)]
 
 
 def metric_columns(metrics: Mapping[str, Any]) -> dict[str, Any]:
     """The metric columns of one trial from :func:`fleet_controller.sim.run_trial`'s dict."""
-    row = {name: metrics.get(name) for name, _ in _METRIC_COLUMNS if not name.startswith("uav_")}
+    row = {
+        name: metrics.get(name)
+        for name, _ in _METRIC_COLUMNS
+        if not name.startswith(("uav_", "fc_"))
+    }
     uavs = metrics.get("uavs") or []
     row["uav_delivered"] = [int(u["delivered"]) for u in uavs]
     row["uav_aborted"] = [int(u["aborted"]) for u in uavs]
     row["uav_state"] = [str(u["state"]) for u in uavs]
+    per_fc = metrics.get("fcs")
+    for col, key in _FC_COLUMNS.items():
+        row[col] = None if per_fc is None else [f.get(key) for f in per_fc]
     return row
 
 
@@ -167,6 +213,9 @@ def load_records(out: str | Path, *, phases: Iterable[str] | None = None) -> pa.
     if not files:
         return record_schema().empty_table()
     table = pa.concat_tables([read_record_file(f) for f in files])
+    # files from before the n_fcs column read it as null: they are one-FC trials
+    i = table.schema.get_field_index("n_fcs")
+    table = table.set_column(i, "n_fcs", pc.fill_null(table["n_fcs"], 1))
     if phases is not None:
         wanted = pa.array(list(phases), type=pa.string())
         table = table.filter(pc.is_in(table["phase"], value_set=wanted))

@@ -19,6 +19,17 @@ file                                      paper
 and ``summary.md``: the medians per condition side by side with the numbers the paper
 quotes (blank where it quotes none). Figures whose conditions are missing are skipped and
 listed in the summary.
+
+When the records include trials with several fulfilment centres (``fleet sweep --fcs``),
+the paper's figures and tables use only the one-FC trials, and two more figures (of the
+main phase) and a section of ``summary.md`` cover the FC counts:
+
+========================================= ===================================================
+``figR1_fcs_delivered_and_time``          delivered share and median delivery time against
+                                          the number of FCs (mean, 95% CI over runs)
+``figR2_fcs_load_per_fc``                 each FC's orders over its trial's mean per FC, and
+                                          each FC's delivered share, a box per FC count
+========================================= ===================================================
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from fleet_controller.core.errors import ConfigError
 from fleet_controller.experiments import figures as fg
 from fleet_controller.experiments.records import load_records
 
-__all__ = ["PAPER_QUOTES", "Report", "build_report"]
+__all__ = ["PAPER_QUOTES", "Report", "build_report", "region_series"]
 
 WINNER_RULES = ("least-confident", "most-confident", "random")
 
@@ -150,6 +161,7 @@ def build_report(
     out_dir = Path(out) if out is not None else sweep_dir / "report"
     out_dir.mkdir(parents=True, exist_ok=True)
     b = _Builder(sweep_dir, out_dir, formats)
+    all_rows, rows = rows, _one_fc(rows)  # the paper's figures: its one FC
     main = _groups(rows, main_phase)
 
     fig3 = (
@@ -198,9 +210,11 @@ def build_report(
         b.report.skipped.append(
             f"fig5d: phase {forecast_phase!r} needs least-confident and reservation records"
         )
+    if _has_regions(all_rows):
+        _regions(b, [r for r in all_rows if r["phase"] == main_phase], main_phase)
     b.report.summary = out_dir / "summary.md"
     b.report.summary.write_text(
-        summary_markdown(rows, main_phase, forecast_phase, accuracy_tau, b.report)
+        summary_markdown(all_rows, main_phase, forecast_phase, accuracy_tau, b.report)
     )
     return b.report
 
@@ -264,13 +278,24 @@ def _condition_key(item: tuple[tuple[str, float], Any]) -> tuple[Any, ...]:
 def summary_markdown(
     rows: Sequence[Row], main_phase: str, forecast_phase: str, accuracy_tau: float, report: Report
 ) -> str:
-    """``summary.md``: paper vs this sweep, then the medians of every condition."""
+    """``summary.md``: paper vs this sweep, then the medians of every condition (and, with
+    several FCs, a table per FC count)."""
     lines = ["# Reproduction summary", ""]
     phases = sorted({r["phase"] for r in rows})
     counts = ", ".join(f"{p}: {sum(r['phase'] == p for r in rows)}" for p in phases)
     lines += [f"Records: {len(rows)} trials ({counts}).", ""]
+    all_rows, rows = rows, _one_fc(rows)
+    if len(rows) < len(all_rows):
+        lines += [
+            f"{len(all_rows) - len(rows)} trials have several fulfilment centres: the paper's "
+            f"tables and figures use the {len(rows)} one-FC trials; see *Several fulfilment "
+            "centres* below for the others.",
+            "",
+        ]
+    phases = sorted({r["phase"] for r in rows})
     main = _groups(rows, main_phase)
-    lines += _paper_table(main, accuracy_tau)
+    if rows:
+        lines += _paper_table(main, accuracy_tau)
     for phase in phases:
         groups = _groups(rows, phase)
         lines += [f"## Medians per condition, phase `{phase}`", ""]
@@ -297,6 +322,8 @@ def summary_markdown(
                 f"| {_fmt(_final_accuracy_pct(rs), 1)} | {q.get('accuracy', '')} |"
             )
         lines.append("")
+    if _has_regions(all_rows):
+        lines += _regions_markdown([r for r in all_rows if r["phase"] == main_phase], main_phase)
     lines += ["## Figures", ""]
     lines += [f"- `{p.name}`" for p in report.figures if p.suffix == ".png"]
     if report.skipped:
@@ -378,3 +405,165 @@ def _caveat(main: Mapping[tuple[str, float], Sequence[Row]]) -> list[str]:
         "8 weeks, 25 UAVs, 20 runs): compare shapes, not numbers.",
         "",
     ]
+
+
+# -- several fulfilment centres ----------------------------------------------------------
+
+#: What tells two conditions apart besides their number of FCs and routing.
+_REGION_FIELDS = ("strategy", "tau_min", "uavs", "weeks", "xi", "preset")
+_REGION_NAMES = ("", "τ=", "UAVs/FC=", "weeks=", "ξ=", "preset ")
+
+Series = list[tuple[str, dict[int, list[Row]]]]
+
+
+def _n_fcs(row: Row) -> int:
+    return int(row.get("n_fcs") or 1)
+
+
+def _one_fc(rows: Sequence[Row]) -> list[Row]:
+    return [r for r in rows if _n_fcs(r) == 1]
+
+
+def _has_regions(rows: Sequence[Row]) -> bool:
+    return any(_n_fcs(r) > 1 for r in rows)
+
+
+def _per_fc_key(r: Row) -> tuple[Any, ...]:
+    return tuple(r[f] for f in _REGION_FIELDS)
+
+
+def _total_key(r: Row) -> tuple[Any, ...]:
+    n = _n_fcs(r)
+    rate = round(n * 60.0 / float(r["tau_min"]), 6)  # orders per hour in the whole area
+    return (r["strategy"], r["weeks"], r["xi"], r["preset"], n * int(r["uavs"]), rate)
+
+
+def _join(rows: Sequence[Row], key: Any) -> dict[tuple[str, Any], dict[int, list[Row]]]:
+    """Series ``(routing, key) -> {n_fcs: runs}``; a one-FC trial (whose routing means
+    nothing) joins every routing's series of its key."""
+    out: dict[tuple[str, Any], dict[int, list[Row]]] = {}
+    for r in rows:
+        if _n_fcs(r) > 1:
+            out.setdefault((str(r["routing"]), key(r)), {}).setdefault(_n_fcs(r), []).append(r)
+    for r in rows:
+        if _n_fcs(r) == 1:
+            for (_, k), points in out.items():
+                if k == key(r):
+                    points.setdefault(1, []).append(r)
+    return dict(sorted(out.items(), key=lambda kv: (kv[0][0], repr(kv[0][1]))))
+
+
+def region_series(rows: Sequence[Row]) -> tuple[Series, str]:
+    """The lines of ``figR1``: trials that differ only in their number of FCs (and so have
+    the same UAVs and τ per FC), one line per routing and condition; or, when that gives
+    longer lines (e.g. a fixed total fleet split over more FCs, ``uavs`` and ``tau_min``
+    scaled with it), trials with the same total fleet (FCs x UAVs) and total order rate.
+    Returns the lines and which of the two they are (``"per FC"`` or ``"in all"``)."""
+    how, series = "per FC", _join(rows, _per_fc_key)
+    total = _join(rows, _total_key)
+
+    def longest(s: Mapping[Any, Mapping[int, Any]]) -> int:
+        return max((len(p) for p in s.values()), default=0)
+
+    if longest(total) > longest(series):
+        how, series = "in all", total
+    routings = {routing for routing, _ in series}
+    keys = [k for _, k in series]
+    varying = [i for i in range(len(keys[0]) if keys else 0) if len({k[i] for k in keys}) > 1]
+    out: Series = []
+    for (routing, k), points in series.items():
+        parts = [routing] if len(routings) > 1 or not varying else []
+        if how == "per FC":
+            parts += [f"{_REGION_NAMES[i]}{_num(k[i])}" for i in varying]
+        else:
+            parts += [f"{k[4]} UAVs in all"]
+            parts += [f"{_num(k[5])} orders/h"] if 5 in varying else []
+            names = ("", "weeks=", "ξ=", "preset ")
+            parts += [f"{names[i]}{_num(k[i])}" for i in varying if i < 4]
+        out.append((", ".join(parts), points))
+    return out, how
+
+
+def _num(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _by_routing(rows: Sequence[Row]) -> dict[str, dict[int, list[Row]]]:
+    """``routing -> {n_fcs: runs}`` over every condition (one-FC trials in every routing)."""
+    routings = sorted({str(r["routing"]) for r in rows if _n_fcs(r) > 1})
+    out: dict[str, dict[int, list[Row]]] = {x: {} for x in routings}
+    for r in rows:
+        for x in routings if _n_fcs(r) == 1 else [str(r["routing"])]:
+            out[x].setdefault(_n_fcs(r), []).append(r)
+    return out
+
+
+def _regions(b: _Builder, rows: Sequence[Row], phase: str) -> None:
+    """``figR1`` and ``figR2`` from the trials of ``phase`` (several FC counts)."""
+    if not _has_regions(rows):
+        b.report.skipped.append(f"figR1-2: no trial of phase {phase!r} has several FCs")
+        return
+    series, how = region_series(rows)
+    title = "UAVs and τ per FC fixed" if how == "per FC" else "total fleet and order rate fixed"
+    b.emit("figR1_fcs_delivered_and_time", fg.fcs_figure(series, f"Fulfilment centres, {title}"))
+    b.emit(
+        "figR2_fcs_load_per_fc",
+        fg.load_per_fc_figure(_by_routing(rows), "Load per fulfilment centre"),
+    )
+
+
+def _span(values: Sequence[float], nd: int = 0) -> str:
+    v = [x for x in values if not math.isnan(x)]
+    if not v:
+        return ""
+    lo, hi = _fmt(min(v), nd), _fmt(max(v), nd)
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
+def _regions_markdown(rows: Sequence[Row], phase: str) -> list[str]:
+    """The section of ``summary.md`` on several FCs: a table per FC count."""
+    lines = [
+        f"## Several fulfilment centres, phase `{phase}`",
+        "",
+        "Each FC has its own UAVs and its own orders (one every τ on average), on a square "
+        "grid; the area gets as many orders as FCs times one FC's. *Delivered* is the share "
+        "of the area's orders delivered by the end, mean over runs ± the 95% t-interval; "
+        "*delivery time* the median over runs of each run's median; *orders per FC* and "
+        "*delivered per FC* the range over every FC of every run. With one FC routing "
+        "means nothing (—).",
+        "",
+    ]
+    if not rows:
+        return [*lines, f"No trials of phase `{phase}`.", ""]
+    for n in sorted({_n_fcs(r) for r in rows}):
+        groups: dict[tuple[Any, ...], list[Row]] = defaultdict(list)
+        for r in rows:
+            if _n_fcs(r) == n:
+                routing = "—" if n == 1 else str(r["routing"])
+                groups[(routing, *_per_fc_key(r))].append(r)
+        lines += [
+            f"### {n} FC{'s' if n > 1 else ''}",
+            "",
+            "| routing | strategy | UAVs/FC | UAVs | τ per FC (min) | weeks | runs | orders "
+            "| delivered % | delivery time (min) | aborted % | orders per FC "
+            "| delivered % per FC |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for (routing, s, tau, uavs, weeks, _, _), rs in sorted(groups.items(), key=repr):
+            share = np.array([fg.delivered_share_pct(r) for r in rs], dtype=float)
+            share = share[~np.isnan(share)]
+            delivered = ""
+            if share.size:
+                mean, half = fg.mean_ci95(share[:, None])
+                delivered = f"{mean[0]:.1f} ± {half[0]:.1f}"
+            per_fc_orders = [o for r in rs for o in fg.per_fc_values(r, "fc_orders", "orders")]
+            per_fc_share = [x for r in rs for x in fg.fc_delivered_shares_pct(r)]
+            lines.append(
+                f"| {routing} | {s} | {uavs} | {n * uavs} | {tau:g} | {weeks:g} | {len(rs)} "
+                f"| {_fmt(_median([r['orders'] for r in rs]))} | {delivered} "
+                f"| {_fmt(_median([r['delivery_time_median_min'] for r in rs]), 1)} "
+                f"| {_fmt(_median([fg.aborted_pct(r) for r in rs]), 1)} "
+                f"| {_span(per_fc_orders)} | {_span(per_fc_share, 1)} |"
+            )
+        lines.append("")
+    return lines

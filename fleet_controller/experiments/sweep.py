@@ -12,6 +12,12 @@ Chaining (the paper's Sec. 5.4): a sweep run with ``--save-policies`` keeps the 
 fleet policies of every trial; a later sweep with ``--policies-from phase=main,strategy=
 least-confident`` starts each of its trials from the policies of the finished trial with
 the same run index and the same ``--match`` fields (default ``tau_min,uavs``).
+
+Several fulfilment centres: the grid field ``fcs`` takes whole numbers, ``N`` meaning
+:func:`~fleet_controller.core.config.fc_grid` ``(N, spacing)`` with ``spacing`` the spec's
+``fc_spacing_m`` (default: the trial's ``distance_max_m``); ``1`` is the paper's one FC, the
+very trial (and trial key) of a sweep without ``fcs``. ``routing`` means nothing with one FC,
+so a grid that crosses ``routing`` with ``fcs = 1`` runs that trial once.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import contextlib
 import hashlib
 import itertools
 import json
+import math
 import os
 import re
 import typing
@@ -28,7 +35,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from fleet_controller.core.config import SimConfig
+from fleet_controller.core.config import SimConfig, fc_grid
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.experiments import executor as ex
 from fleet_controller.experiments import records as rec
@@ -44,6 +51,7 @@ __all__ = [
     "parse_grid_values",
     "plan",
     "run_sweep",
+    "run_trials",
 ]
 
 Trial = ex.Trial
@@ -60,16 +68,34 @@ PAPER_STRATEGIES: tuple[str, ...] = (
 )
 
 _HINTS = typing.get_type_hints(SimConfig)
-#: Fields a grid can range over: the scalar ones (``seed`` comes from ``--seed``/``--runs``).
+#: Fields a grid can range over: the scalar ones (``seed`` comes from ``--seed``/``--runs``)
+#: and ``fcs``, as a number of FCs.
 GRID_FIELDS = tuple(
-    f.name for f in fields(SimConfig) if _HINTS[f.name] in (int, float, str, str | None)
+    f.name
+    for f in fields(SimConfig)
+    if _HINTS[f.name] in (int, float, str, str | None) or f.name == "fcs"
 )
 _NOT_GRIDDABLE = ("seed",)
 _PHASE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
+def _fcs_count(v: Any) -> int:
+    """A grid value of ``fcs``: a number of FCs (errors name the value)."""
+    n = v
+    if isinstance(v, str):
+        try:
+            n = int(v.strip())
+        except ValueError:
+            n = None
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"fcs values must be whole numbers of FCs >= 1, got {v!r}")
+    return n
+
+
 def _field_value(name: str, text: str) -> Any:
     """Convert a command-line value to the type of config field ``name``."""
+    if name == "fcs":
+        return _fcs_count(text)
     hint = _HINTS[name]
     try:
         if hint is int:
@@ -118,9 +144,10 @@ class SweepSpec:
     """What a sweep runs. Validated when built; errors name the bad value.
 
     ``base`` holds every non-grid setting (its ``seed`` is the base seed); ``grid`` maps
-    config fields to the values to cross, in order. ``policies_from`` selects finished
-    trials (with saved policies) of the same sweep directory to start from; they are
-    matched on ``run`` and on the ``match`` fields.
+    config fields to the values to cross, in order (``fcs``: numbers of FCs, on a square
+    grid ``fc_spacing_m`` apart, default each trial's ``distance_max_m``). ``policies_from``
+    selects finished trials (with saved policies) of the same sweep directory to start from;
+    they are matched on ``run`` and on the ``match`` fields.
     """
 
     base: SimConfig = field(default_factory=SimConfig)
@@ -130,6 +157,7 @@ class SweepSpec:
     save_policies: bool = False
     policies_from: tuple[tuple[str, Any], ...] | None = None
     match: tuple[str, ...] = ("tau_min", "uavs")
+    fc_spacing_m: float | None = None
 
     def __post_init__(self) -> None:
         grid = self.grid.items() if isinstance(self.grid, Mapping) else self.grid
@@ -146,6 +174,26 @@ class SweepSpec:
         dup = sorted({k for k in names if names.count(k) > 1})
         if dup:
             raise ConfigError(f"grid field(s) given twice: {', '.join(dup)}")
+        n_fcs = [self.base.n_fcs]
+        if "fcs" in names:
+            values = tuple(_fcs_count(v) for v in dict(grid)["fcs"])
+            grid = tuple((k, values if k == "fcs" else v) for k, v in grid)
+            object.__setattr__(self, "grid", grid)
+            n_fcs = list(values)
+        if self.fc_spacing_m is not None:
+            sp = self.fc_spacing_m
+            if isinstance(sp, bool) or not isinstance(sp, int | float) or not math.isfinite(sp):
+                raise ConfigError(f"fc_spacing_m must be a finite number, got {sp!r}")
+            if sp <= 0:
+                raise ConfigError(f"fc_spacing_m must be > 0, got {sp!r}")
+            if "fcs" not in names:
+                raise ConfigError(f"fc_spacing_m={sp!r} needs a grid over fcs (--fcs N,...)")
+        several = [n for n in n_fcs if n > 1]
+        if several and (self.save_policies or self.policies_from is not None):
+            raise ConfigError(
+                "--save-policies and --policies-from keep one fleet; fcs="
+                f"{several[0]} has several (use fcs=1)"
+            )
         if isinstance(self.runs, bool) or not isinstance(self.runs, int) or self.runs < 1:
             raise ConfigError(f"runs must be a whole number >= 1, got {self.runs!r}")
         if not isinstance(self.phase, str) or not _PHASE.match(self.phase):
@@ -164,7 +212,8 @@ class SweepSpec:
 
     @property
     def n_trials(self) -> int:
-        """Number of trials in the grid."""
+        """Number of grid points times runs (:func:`plan` runs a one-FC trial once
+        whatever its ``routing``, so it may give fewer)."""
         n = self.runs
         for _, values in self.grid:
             n *= len(values)
@@ -200,16 +249,34 @@ class SweepResult:
 def _overrides(cfg: SimConfig) -> dict[str, Any]:
     """The fields of ``cfg`` that differ from its preset's defaults."""
     plain = SimConfig.from_mapping({}, preset=cfg.preset).to_dict()
-    return {k: v for k, v in cfg.to_dict().items() if v != plain[k] and k != "preset"}
+    return {
+        k: v
+        for k, v in cfg.to_dict().items()
+        if (k not in plain or v != plain[k]) and k != "preset"  # fcs, routing: only if set
+    }
 
 
-def _point_config(base: SimConfig, point: Mapping[str, Any], seed: int) -> SimConfig:
-    """``base`` with a grid point applied; a different preset re-applies its values."""
+def _point_config(
+    base: SimConfig, point: Mapping[str, Any], seed: int, fc_spacing_m: float | None = None
+) -> SimConfig:
+    """``base`` with a grid point applied; a different preset re-applies its values.
+
+    ``fcs = N`` becomes N positions on a square grid ``fc_spacing_m`` apart (default: the
+    trial's ``distance_max_m``), and ``fcs = 1`` the paper's one FC (``fcs=None``).
+    """
     point = dict(point)
     preset = point.pop("preset", base.preset)
+    n_fcs = point.pop("fcs", None)
+    if n_fcs is not None:  # first without the FCs: the spacing may follow distance_max_m
+        point["fcs"] = None
     if preset != base.preset:
-        return SimConfig.from_mapping({**_overrides(base), **point, "seed": seed}, preset=preset)
-    return base.replace(**point, seed=seed)
+        cfg = SimConfig.from_mapping({**_overrides(base), **point, "seed": seed}, preset=preset)
+    else:
+        cfg = base.replace(**point, seed=seed)
+    if n_fcs is not None and n_fcs > 1:
+        spacing = cfg.distance_max_m if fc_spacing_m is None else fc_spacing_m
+        cfg = cfg.replace(fcs=fc_grid(n_fcs, spacing))
+    return cfg
 
 
 def _sha256_file(path: str | Path) -> str:
@@ -276,13 +343,15 @@ def plan(spec: SweepSpec, out: str | Path) -> list[Trial]:
     keys: set[str] = set()
     for r in range(spec.runs):
         for point in points:
-            cfg = _point_config(spec.base, point, spec.base.seed + r)
+            cfg = _point_config(spec.base, point, spec.base.seed + r, spec.fc_spacing_m)
             if source is not None:
                 cfg = cfg.replace(policies=str(source.find(r, cfg).resolve()))
             sha = _sha256_file(cfg.policies) if cfg.policies else None
             label = _label(Path(cfg.policies), out) if cfg.policies else None
             key = trial_key(spec.phase, cfg, sha)
             if key in keys:
+                if cfg.fcs is None and "routing" in point:
+                    continue  # one FC: routing changes nothing, the trial is already planned
                 raise ConfigError(f"the grid has two identical trials ({point!r}, run {r})")
             keys.add(key)
             trials.append(Trial(key, spec.phase, r, cfg, spec.save_policies, sha, label))
@@ -313,7 +382,7 @@ def _store(outcome: ex.Outcome, out: Path) -> None:
     rec.write_record(out / "trials" / f"{outcome.key}.parquet", row)
 
 
-def _write_manifest(spec: SweepSpec, out: Path, argv: Sequence[str] | None) -> None:
+def _write_manifest(spec: SweepSpec, out: Path, argv: Sequence[str] | None, n_trials: int) -> None:
     data = {
         "phase": spec.phase,
         "grid": {k: list(v) for k, v in spec.grid},
@@ -325,8 +394,10 @@ def _write_manifest(spec: SweepSpec, out: Path, argv: Sequence[str] | None) -> N
         "match": list(spec.match),
         "base": spec.base.to_dict(),
         "argv": list(argv) if argv is not None else None,
-        "n_trials": spec.n_trials,
+        "n_trials": n_trials,
     }
+    if spec.fc_spacing_m is not None:
+        data["fc_spacing_m"] = spec.fc_spacing_m
     path = out / f"sweep-{spec.phase}.json"
     text = json.dumps(data, indent=1, default=str)
     rec.write_atomic(path, lambda tmp: tmp.write_text(text))
@@ -351,10 +422,33 @@ def run_sweep(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     trials = plan(spec, out)
+    _write_manifest(spec, out, argv, len(trials))
+    return run_trials(
+        trials, out, workers=workers, scheduler=scheduler, progress=progress, label=spec.phase
+    )
+
+
+def run_trials(
+    trials: Sequence[Trial],
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    label: str = "sweep",
+) -> SweepResult:
+    """Run the planned ``trials`` (e.g. of several :func:`plan` calls) not yet under ``out``,
+    in the order given, as :func:`run_sweep` does; no manifest is written."""
+    if workers is not None and workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = [t.key for t in trials]
+    if len(set(keys)) != len(keys):
+        raise ConfigError("run_trials got the same trial twice")
     todo = [t for t in trials if not _is_done(t, out)]
-    _write_manifest(spec, out, argv)
     n_workers = workers or os.cpu_count() or 1
-    bar = ex.Progress(len(trials), len(trials) - len(todo), enabled=progress, label=spec.phase)
+    bar = ex.Progress(len(trials), len(trials) - len(todo), enabled=progress, label=label)
     failed: list[tuple[str, str]] = []
     source = (
         ex.run_dask(todo, scheduler)
