@@ -204,21 +204,72 @@ def test_feeding_orders_one_by_one_replays_the_trial_exactly(strategy: str) -> N
         sim.feed(1.0, 2000.0, 1.0, 0.0)
 
 
-def test_the_fleet_wide_windows_are_each_uavs_own() -> None:
+@pytest.mark.parametrize("preset", ["paper", "authors"])
+@pytest.mark.parametrize("strategy", ["least-confident", "reservation", "threshold-60", "oracle"])
+def test_the_fleet_wide_windows_are_each_uavs_own(preset: str, strategy: str) -> None:
     """order_windows computes every waiting UAV's window at once; the per-UAV path (used
-    for policies that are not linear) gives the same values."""
+    for policies that are not linear) gives the same values, with SoC rounding too."""
     from fleet_controller.sim import Simulation
 
-    sim = Simulation(SimConfig(tau_min=15.0, seed=2, weeks=0.2))
-    sim.advance(0.1 * 7 * 24 * 3600)
-    assert sim._wait  # some UAVs charge at the FC now
-    for d, m in ((1200.0, 0.6), (4000.0, 2.5), (5900.0, 4.9)):
-        fast = sim.order_windows(sim._now, d, m)
-        sim._all_linear = False
-        slow = sim.order_windows(sim._now, d, m)
-        sim._all_linear = True
-        np.testing.assert_array_equal(fast[0], slow[0])
-        np.testing.assert_array_equal(fast[1], slow[1])
+    cfg = SimConfig.from_mapping(
+        {"tau_min": 15.0, "seed": 2, "weeks": 0.2, "strategy": strategy}, preset=preset
+    )
+    sim = Simulation(cfg)
+    compared = 0
+    for stop in np.linspace(0.01, 0.19, 10):
+        sim.advance(stop * 7 * 24 * 3600)
+        compared += len(sim._wait)  # the UAVs charging at the FC now
+        for d, m in ((1200.0, 0.6), (4000.0, 2.5), (5900.0, 4.9)):
+            for any_bid in (True, False):
+                fast = sim.order_windows(sim._now, d, m, any_bid=any_bid)
+                linear, sim._all_linear = sim._all_linear, False
+                slow = sim.order_windows(sim._now, d, m, any_bid=any_bid)
+                sim._all_linear = linear
+                np.testing.assert_array_equal(fast[0], slow[0])
+                np.testing.assert_array_equal(fast[1], slow[1])
+    assert compared >= 10
+
+
+def test_an_order_fed_at_a_bad_time_is_refused_and_changes_nothing() -> None:
+    from fleet_controller.sim import Simulation
+
+    cfg = SimConfig(tau_min=20.0, seed=1, weeks=0.1)
+    sim = Simulation(cfg, schedule=tuple(np.empty(0) for _ in range(4)))
+    sim.feed(100.0, 2000.0, 1.0, 0.0)
+    for bad, match in (
+        (float("nan"), "finite time in s, got nan"),
+        (float("inf"), "finite time in s, got inf"),
+        (50.0, "arrives before sim time 100.0 s"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            sim.feed(bad, 2000.0, 1.0, 0.0)
+        with pytest.raises(ValueError, match=match):
+            sim.offer(bad, 2000.0, 1.0)
+    assert sim._now == 100.0  # nothing was played by the refused orders
+    sim.feed(200.0, 2500.0, 1.5, 90.0)
+    assert sim.finish().metrics["orders"] == 2
+
+
+def test_an_auction_routes_every_order_within_reach() -> None:
+    """Each order goes to an FC within ``distance_max_m``; it leaves its nearest FC only
+    for one whose offer is earlier."""
+    from fleet_controller.core.region import cell_configs
+    from fleet_controller.sim.region import _auction
+
+    cfg = SimConfig.from_mapping(
+        {"fcs": 4, "uavs": 8, "tau_min": 10.0, "weeks": 0.3, "seed": 6, "routing": "auction"}
+    )
+    nearest = region_orders(cfg)
+    routed, results = _auction(cfg, nearest, cell_configs(cfg), {})
+    assert routed.fc.size == nearest.fc.size
+    assert (routed.distance_m <= cfg.distance_max_m).all()
+    moved = routed.fc != nearest.fc
+    assert 0 < moved.mean() < 0.5  # most orders stay with their nearest FC
+    for k in np.flatnonzero(moved)[:20]:
+        dist = routed.distances_from_fcs(int(k))
+        assert dist[routed.fc[k]] <= cfg.distance_max_m
+        assert dist[routed.fc[k]] >= dist[nearest.fc[k]]  # it went further, for time
+    assert [r.metrics["orders"] for r in results] == np.bincount(routed.fc, minlength=4).tolist()
 
 
 def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
@@ -244,9 +295,9 @@ def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
 @pytest.mark.parametrize(
     ("extra", "match"),
     [
-        (["--routing", "auction"], "routing 'auction' runs in the fast simulator"),
+        (["--routing", "auction"], "--routing auction runs in the fast simulator"),
         (["--web", "127.0.0.1:0"], "--web shows one FC"),
-        (["--base-port", "40000"], "base_port takes one FC"),
+        (["--base-port", "40000"], "--base-port takes one FC"),
     ],
 )
 def test_fleet_run_refuses_what_several_fcs_cannot_do_yet(extra, match) -> None:
@@ -281,3 +332,37 @@ async def test_a_region_in_two_processes_gives_one_record() -> None:
     assert record["stopped_early"] is False
     with pytest.raises(ConfigError, match="processes must be a whole number >= 1, got 0"):
         await run_region_live(cfg, processes=0)
+
+
+@pytest.mark.network
+@pytest.mark.asyncio
+async def test_a_region_whose_processes_fail_says_why() -> None:
+    """Every worker refuses the run (one FC's option with several): the parent raises
+    with each worker's reason instead of waiting or returning half a record."""
+    from fleet_controller.runtime.fleet import LiveConfig
+    from fleet_controller.runtime.region import run_region_live
+
+    sim = SimConfig.from_mapping({"fcs": 2, "uavs": 1, "tau_min": 8.0, "seed": 5})
+    cfg = LiveConfig(sim=sim, hours=0.1, speedup=100.0, base_port=40000)
+    with pytest.raises(RuntimeError, match=r"2 of 2 FCs did not finish: .*--base-port"):
+        await run_region_live(cfg, processes=2)
+
+
+@pytest.mark.network
+def test_fleet_run_with_one_fc_is_the_papers_run() -> None:
+    out = subprocess.run(
+        [*FLEET, "run", "--fcs", "1", "--vehicles", "2", "--hours", "0.01", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
+    record = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "fcs" not in record and "fcs" not in record["config"], record["config"]
+    bad = subprocess.run(
+        [*FLEET, "run", "--fcs", "1", "--processes", "2", "--hours", "0.01"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert bad.returncode == 2 and "needs --fcs N with N > 1" in bad.stderr, bad.stderr

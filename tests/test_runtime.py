@@ -161,12 +161,22 @@ async def _rates_follow_the_flight(clock: VirtualClock) -> None:
     # 300x: back at the FC a battery sample per 30 sim s is 10 Hz; position, status 1 Hz
     landed = 0
     for v in vs:
-        battery = [r for u, k, r in seen if u == v.uav_id and k == "battery"]
-        others = {r for u, k, r in seen if u == v.uav_id and k != "battery"}
-        assert battery[::2] == [40.0] * len(battery[::2]), battery  # each take-off
-        assert battery[1::2] == [10.0] * len(battery[1::2]), battery  # each landing
-        assert others <= {8.0, 1.0}, others
-        landed += len(battery[1::2])
+        asked = {
+            kind: [r for u, k, r in seen if u == v.uav_id and k == kind]
+            for kind in ("battery", "position", "status")
+        }
+        flights = len(asked["battery"][::2])
+        for kind, (fast, slow) in {
+            "battery": (40.0, 10.0),
+            "position": (8.0, 1.0),
+            "status": (8.0, 1.0),
+        }.items():
+            # each take-off asks for the flight rate, each landing for the ground rate
+            assert asked[kind] == [fast, slow] * (len(asked[kind]) // 2) + [fast] * (
+                len(asked[kind]) % 2
+            ), (kind, asked)
+            assert len(asked[kind][::2]) == flights, asked
+        landed += len(asked["battery"][1::2])
     assert landed >= 1, seen  # a flight ended at the FC during the run
 
 

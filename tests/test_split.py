@@ -703,8 +703,16 @@ async def test_two_fcs_each_with_its_fleet_on_its_own_prefix(
     orders = region_orders(sim)
     for j in range(2):
         m = fc_result(procs, f"fc{j}")
-        arrivals = orders.schedule(j)[0]
-        assert m["orders"] == int(np.count_nonzero(arrivals < HOURS * 3600)), m
+        arrivals, distances, masses, _ = orders.schedule(j)
+        taken = arrivals < HOURS * 3600
+        assert m["orders"] == int(np.count_nonzero(taken)), m
+        with OrderStore(tmp_path / f"fc{j}.sqlite") as store:  # its very orders, none other
+            stored = sorted(
+                (s.order.arrival_s, s.order.distance_m, s.order.mass_kg) for s in store.load()
+            )
+        np.testing.assert_allclose(
+            np.array(stored), np.column_stack([arrivals, distances, masses])[taken]
+        )
         assert m["config"]["seed"] == cells[j].seed
         for u in m["uavs"]:
             agent = fc_result(procs, f"fc{j}-agent{u['uav_id']}")

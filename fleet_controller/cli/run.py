@@ -52,7 +52,7 @@ def _live_config(args: argparse.Namespace) -> LiveConfig:
     key, state_path = signing_from_args(args, state_dir=args.state_dir)
     if args.connect:
         check_backend_tlog(args.vehicle_backend, args.tlog)
-    return LiveConfig(
+    cfg = LiveConfig(
         sim=sim,
         hours=args.hours,
         speedup=args.speedup if args.speedup is not None else (1.0 if args.connect else 200.0),
@@ -71,6 +71,11 @@ def _live_config(args: argparse.Namespace) -> LiveConfig:
         vehicle_backend=args.vehicle_backend,
         flight_rates_hz=args.flight_rates,
     )
+    if cfg.sim.fcs is not None and cfg.sim.n_fcs == 1:  # one FC is the paper's run
+        from fleet_controller.runtime.region import cell_live_config
+
+        cfg = cell_live_config(cfg, 0)
+    return cfg
 
 
 def _duration(s: float) -> str:
@@ -251,7 +256,10 @@ def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
         raise ConfigError(f"--processes must be >= 1, got {args.processes}")
     if cfg.sim.fcs is None:
         if args.processes != 1:
-            raise ConfigError(f"--processes {args.processes} spreads FCs: it needs --fcs")
+            raise ConfigError(
+                f"--processes {args.processes} spreads several FCs over processes: it needs "
+                "--fcs N with N > 1"
+            )
         return
     for flag in ("web", "dashboard", "record", "geojson"):
         if getattr(args, flag, None):

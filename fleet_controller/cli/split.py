@@ -21,6 +21,7 @@ from fleet_controller.cli.linkopts import (
     add_signing_arguments,
     check_backend_tlog,
     home_arg,
+    pair_arg,
     signing_from_args,
 )
 from fleet_controller.cli.run import print_result
@@ -115,17 +116,19 @@ def _live(args: argparse.Namespace, **kw: Any) -> Any:
     if sim.fcs is not None and args.fc_index is None:
         raise ConfigError(f"--fcs {sim.n_fcs}: say which FC this is with --fc-index J")
     cfg = live_config(sim, hours=args.hours, **kw)
-    return cfg if sim.fcs is None else cell_live_config(cfg, args.fc_index)
+    if sim.fcs is None:
+        return cfg
+    return cell_live_config(cfg, args.fc_index, default_home=False)
 
 
 def _fc_schedule(args: argparse.Namespace) -> Any:
-    """FC ``--fc-index``'s routed orders, or None (the paper's draw for one FC)."""
+    """FC ``--fc-index``'s routed orders up to ``--hours``, or None (the paper's draw)."""
     if args.fc_index is None:
         return None
     from fleet_controller.core.region import region_orders
 
     sim = config_from_args(args, **({"xi": LIVE_DEFAULT_XI} if args.xi is None else {}))
-    return region_orders(sim).schedule(args.fc_index)
+    return region_orders(sim.replace(weeks=args.hours / 168.0)).schedule(args.fc_index)
 
 
 def _with_signals(main: Callable[[asyncio.Event], Awaitable[dict[str, Any]]]) -> dict[str, Any]:
@@ -218,6 +221,7 @@ def run_agent_command(args: argparse.Namespace) -> int:
         signing_key=key,
         signing_state_path=state_path,
         vehicle_backend=args.vehicle_backend,
+        flight_rates_hz=args.flight_rates,
     )
     try:
         result = _with_signals(
@@ -327,6 +331,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     g.add_argument(
         "--tlog", metavar="FILE", help="record this agent's MAVLink traffic, both directions"
+    )
+    g.add_argument(
+        "--flight-rates",
+        type=pair_arg("--flight-rates", "BATT,POS"),
+        metavar="BATT,POS",
+        help="telemetry asked of the vehicle in flight, Hz wall clock (battery; position and "
+        "status; default 50,20)",
     )
     add_signing_arguments(g)
     g.add_argument(

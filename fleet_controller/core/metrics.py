@@ -118,6 +118,13 @@ def summarize_region(
         else [float(np.mean(w)) for w in zip(*acc, strict=False)]  # type: ignore[arg-type]
     )
     arrivals = int(sum(c["orders"] for c in cells))
+    weeks = max(len(c["backlog_age_h_by_week"]) for c in cells)
+    backlog = [
+        float(
+            sum(c["backlog_age_h_by_week"][w] for c in cells if w < len(c["backlog_age_h_by_week"]))
+        )
+        for w in range(weeks)
+    ]
     record = summarize(
         arrivals_s=range(arrivals),  # only their number counts here
         delivery_times_s=[t for ts in delivery_times_s for t in ts],
@@ -129,6 +136,8 @@ def summarize_region(
         wall_s=wall_s,
         config=config,
     )
+    # Each FC's backlog at its own end (FCs in the loop start and stop at their own times)
+    record["backlog_age_h_by_week"] = backlog
     uavs: list[dict[str, Any]] = []
     per_fc: list[dict[str, Any]] = []
     for j, c in enumerate(cells):

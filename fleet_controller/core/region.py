@@ -69,20 +69,26 @@ class RegionOrders:
     distance_m: np.ndarray  #: from that FC
     bearing_deg: np.ndarray  #: from that FC
     n_fcs: int
-    #: distance from every FC (orders x FCs); from its origin FC exactly the draw
-    distances_m: np.ndarray
-    #: bearing of the order from its origin FC, as drawn
-    drawn_bearing_deg: np.ndarray
+    drawn_distance_m: np.ndarray  #: from its origin FC, as drawn
+    drawn_bearing_deg: np.ndarray  #: from its origin FC, as drawn
     fc_positions: np.ndarray  #: (east_m, north_m) of every FC
 
-    def placed_counts(self) -> list[int]:
-        """How many orders each FC's surroundings placed."""
-        return [int(x) for x in np.bincount(self.origin, minlength=self.n_fcs)]
+    def placed_counts(self, placed: np.ndarray | None = None) -> list[int]:
+        """How many orders each FC's surroundings placed (of those ``placed`` selects)."""
+        origin = self.origin if placed is None else self.origin[placed]
+        return [int(x) for x in np.bincount(origin, minlength=self.n_fcs)]
 
     def schedule(self, j: int) -> Schedule:
         """FC ``j``'s orders, in arrival order, as :class:`Simulation` takes them."""
         k = self.fc == j
         return (self.arrival_s[k], self.distance_m[k], self.mass_kg[k], self.bearing_deg[k])
+
+    def distances_from_fcs(self, k: int) -> np.ndarray:
+        """Distance (m) of order ``k`` from every FC (from its origin FC, the drawn one)."""
+        pos = self.fc_positions
+        dist = np.hypot(self.east_m[k] - pos[:, 0], self.north_m[k] - pos[:, 1])
+        dist[self.origin[k]] = self.drawn_distance_m[k]
+        return dist
 
     def bearing_from(self, k: int, j: int) -> float:
         """Bearing (deg) of order ``k`` from FC ``j`` (the drawn one from its origin)."""
@@ -94,17 +100,36 @@ class RegionOrders:
     def routed(self, fc: np.ndarray) -> RegionOrders:
         """The same orders routed to ``fc`` (one FC index per order)."""
         fc = np.asarray(fc, dtype=np.intp)
-        rows = np.arange(fc.size)
         pos = self.fc_positions
         own = fc == self.origin
-        bearing = np.where(
-            own,
-            self.drawn_bearing_deg,
-            np.degrees(np.arctan2(self.east_m - pos[fc, 0], self.north_m - pos[fc, 1])) % 360.0,
-        )
+        de = self.east_m - pos[fc, 0]
+        dn = self.north_m - pos[fc, 1]
         return dataclasses.replace(
-            self, fc=fc, distance_m=self.distances_m[rows, fc], bearing_deg=bearing
+            self,
+            fc=fc,
+            distance_m=np.where(own, self.drawn_distance_m, np.hypot(de, dn)),
+            bearing_deg=np.where(
+                own, self.drawn_bearing_deg, np.degrees(np.arctan2(de, dn)) % 360.0
+            ),
         )
+
+
+#: Orders whose distances to every FC are computed at once when routing (bounds memory).
+_CHUNK = 65536
+
+
+def _nearest(
+    east: np.ndarray, north: np.ndarray, d: np.ndarray, origin: np.ndarray, fcs: np.ndarray
+) -> np.ndarray:
+    """The nearest FC of each order (its origin FC on a tie), chunk by chunk."""
+    out = np.empty(east.size, dtype=np.intp)
+    for a in range(0, east.size, _CHUNK):
+        z = slice(a, a + _CHUNK)
+        dist = np.hypot(east[z, None] - fcs[None, :, 0], north[z, None] - fcs[None, :, 1])
+        rows = np.arange(dist.shape[0])
+        dist[rows, origin[z]] = d[z]
+        out[z] = np.where(d[z] <= dist.min(axis=1), origin[z], dist.argmin(axis=1))
+    return out
 
 
 def region_orders(config: SimConfig) -> RegionOrders:
@@ -125,11 +150,6 @@ def region_orders(config: SimConfig) -> RegionOrders:
     rad = np.radians(b)
     east = fcs[origin, 0] + d * np.sin(rad)
     north = fcs[origin, 1] + d * np.cos(rad)
-    # Distance from every FC; from the FC an order was drawn around, exactly the draw.
-    dist = np.hypot(east[:, None] - fcs[None, :, 0], north[:, None] - fcs[None, :, 1])
-    rows = np.arange(t.size)
-    dist[rows, origin] = d
-    nearest = np.where(dist[rows, origin] <= dist.min(axis=1), origin, dist.argmin(axis=1))
     drawn = RegionOrders(
         arrival_s=t,
         mass_kg=m,
@@ -140,8 +160,8 @@ def region_orders(config: SimConfig) -> RegionOrders:
         distance_m=d,
         bearing_deg=b,
         n_fcs=n_fcs,
-        distances_m=dist,
+        drawn_distance_m=d,
         drawn_bearing_deg=b,
         fc_positions=fcs,
     )
-    return drawn.routed(nearest)
+    return drawn.routed(_nearest(east, north, d, origin, fcs))

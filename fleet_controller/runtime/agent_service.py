@@ -135,7 +135,8 @@ class AgentService:
         clock), from take-off to the landing at the FC.
     ground_rates_hz : (float, float), optional
         What it is asked for back at the FC; default: a battery sample per 30 sim s (2 to
-        10 Hz, as the MAVLink link starts its streams) and position and status at 1 Hz.
+        10 Hz, as the MAVLink link starts its streams) and position and status at 1 Hz,
+        each at most its flight rate.
     mission_limits : MissionLimits, optional
         Deadlines and progress rules of each flight phase (:mod:`fleet_controller.core.mission`).
     status_lag_wall_s : float, default 3
@@ -187,9 +188,9 @@ class AgentService:
         self._reported = False  # the current attempt's outcome is reported
         self.status_period_s = status_period_s
         self.flight_rates_hz = flight_rates_hz
-        self.ground_rates_hz = ground_rates_hz or (
-            max(2.0, min(10.0, clock.speedup / 30.0)),
-            1.0,
+        self.ground_rates_hz = ground_rates_hz or (  # never above the flight's
+            min(flight_rates_hz[0], max(2.0, min(10.0, clock.speedup / 30.0))),
+            min(flight_rates_hz[1], 1.0),
         )
         self.on_change = on_change
         self.mission_limits = mission_limits if mission_limits is not None else MissionLimits()

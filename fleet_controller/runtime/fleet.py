@@ -149,7 +149,7 @@ class LiveConfig:
                 )
             for name, v in zip(("battery", "position"), rates, strict=True):
                 try:
-                    check_number(f"flight rate ({name})", v, lo=1.0, hi=100.0)
+                    check_number(f"--flight-rates {name} rate", v, lo=1.0, hi=100.0)
                 except ValueError as exc:
                     raise ConfigError(str(exc)) from None
             object.__setattr__(self, "flight_rates_hz", (float(rates[0]), float(rates[1])))

@@ -5,11 +5,13 @@ routes the orders for both drivers): FC ``j`` is at its position east and north 
 ``config.home`` (CMAC by default), runs its own FC service, bus and agents, and flies its
 own emulated fleet, homed there, on its own MAVLink links (one UDP port per vehicle, so
 sysids repeat from FC to FC and a region is not limited to 255 vehicles). Every emulator
-and every FC share one :class:`~fleet_controller.runtime.clock.ScaledClock`; each FC reads
-it from the instant its vehicles were ready, as one FC alone does.
+and every FC share one :class:`~fleet_controller.runtime.clock.ScaledClock` (in several
+processes, clocks with one origin on the wall clock); each FC reads it from the instant its
+own vehicles were ready, as one FC alone does, so each FC has its own operation period.
 
-The record is the region's (:func:`fleet_controller.core.metrics.summarize_region`), with
-the live keys of each FC summed (late slots, rejected orders) or listed per FC.
+The record is the region's (:func:`fleet_controller.core.metrics.summarize_region`): each
+FC measured over its own period, the live keys summed (late slots, rejected orders) or
+listed per FC.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from energy.geo import offset_latlon
 from fleet_controller.core.errors import ConfigError
@@ -56,27 +60,35 @@ def _suffixed(path: str | None, j: int) -> str | None:
     return str(p.with_name(f"{p.stem}-fc{j}{p.suffix}"))
 
 
-def cell_live_config(config: LiveConfig, j: int) -> LiveConfig:
+def cell_live_config(config: LiveConfig, j: int, *, default_home: bool = True) -> LiveConfig:
     """FC ``j``'s own :class:`LiveConfig`: its cell (seed, fleet) and its home, east and
-    north of ``config.home`` (CMAC by default) by its position. A split deployment runs
-    ``fleet fc`` and the ``fleet agent`` processes of FC ``j`` with it (``--fc-index j``)."""
+    north of ``config.home`` by its position. Without ``config.home`` the positions are
+    from CMAC (the emulator's home), or, with ``default_home=False`` (a split FC, whose
+    vehicles are elsewhere), the FC's home stays unknown unless it is the origin.
+
+    A split deployment runs ``fleet fc`` and the ``fleet agent`` processes of FC ``j``
+    with it (``--fc-index j``). One FC at the origin is ``config`` as the paper runs it.
+    """
     sim = config.sim
     if sim.fcs is None:
         if j != 0:
-            raise ConfigError(f"fc index {j!r} needs several fcs; there is one FC (index 0)")
+            raise ConfigError(f"--fc-index {j!r} needs --fcs (several FCs); one FC is index 0")
         return config
     if isinstance(j, bool) or not isinstance(j, int) or not 0 <= j < sim.n_fcs:
-        raise ConfigError(f"fc index must be in 0..{sim.n_fcs - 1}, got {j!r}")
-    if sim.routing != "nearest":
+        raise ConfigError(f"--fc-index must be in 0..{sim.n_fcs - 1}, got {j!r}")
+    if sim.n_fcs > 1 and sim.routing != "nearest":
         raise ConfigError(
-            f"routing {sim.routing!r} runs in the fast simulator (fleet sim); in the loop "
-            "orders go to the nearest FC (routing nearest)"
+            f"--routing {sim.routing} runs in the fast simulator (fleet sim); in the loop "
+            "orders go to the nearest FC (--routing nearest)"
         )
+    east, north = sim.fcs[j]
+    cell = cell_configs(sim)[j]
+    if config.home is None and (not default_home or (east, north) == (0.0, 0.0)):
+        return dataclasses.replace(config, sim=cell)  # at the origin, or not known here
     home = tuple(config.home) if config.home is not None else _DEFAULT_HOME
     alt = home[2] if len(home) == 3 else _DEFAULT_HOME[2]
-    east, north = sim.fcs[j]
     lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
-    return dataclasses.replace(config, sim=cell_configs(sim)[j], home=(lat, lon, alt))
+    return dataclasses.replace(config, sim=cell, home=(lat, lon, alt))
 
 
 def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
@@ -85,11 +97,15 @@ def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
     sim = config.sim
     if sim.fcs is None:
         return [config]
-    for name in ("connect", "orders_file", "store_path"):
+    for flag, name in (
+        ("--connect", "connect"),
+        ("--orders-file", "orders_file"),
+        ("--store", "store_path"),
+    ):
         if getattr(config, name):
-            raise ConfigError(f"{name} takes one FC; it is not supported with several fcs yet")
+            raise ConfigError(f"{flag} ({name}) takes one FC; not supported with --fcs yet")
     if config.base_port is not None:
-        raise ConfigError("base_port takes one FC; with several fcs ports are picked free")
+        raise ConfigError("--base-port takes one FC; with --fcs the ports are picked free")
     return [
         dataclasses.replace(
             cell_live_config(config, j),
@@ -134,9 +150,12 @@ async def open_region(
     """
     if config.sim.fcs is None:
         raise ConfigError("open_region needs sim.fcs (FC positions); one FC is open_fleet")
-    for name in ("schedule", "vehicles", "bus", "mavlink_url"):
+    for name in ("schedule", "vehicles", "bus", "mavlink_url", "mqtt_url", "client_id"):
         if name in kwargs:
-            raise ConfigError(f"open_region picks {name} for each FC itself")
+            raise ConfigError(
+                f"open_region picks {name} for each FC itself (one MQTT prefix per FC: run "
+                "fleet fc --fc-index J for each)"
+            )
     orders = region_orders(config.sim)
     region = RegionRun(config, orders, clock=clock or ScaledClock(config.speedup))
     cells = cell_live_configs(config)
@@ -185,6 +204,10 @@ def merge_outcomes(
     if [o.fc for o in outcomes] != list(range(sim.n_fcs)):
         raise ValueError(f"outcomes of FCs {[o.fc for o in outcomes]}, not of all {sim.n_fcs}")
     cells = [o.metrics for o in outcomes]
+    # The orders each FC's surroundings placed before the end of the FC that took them
+    # (each FC in the loop ends its operation period at its own time).
+    end_s = np.array([c["sim_hours"] * 3600.0 for c in cells])
+    placed = orders.arrival_s < end_s[orders.fc]
     conf = sim.to_dict()
     conf["speedup"] = config.speedup
     conf["autopilot"] = config.autopilot
@@ -193,7 +216,7 @@ def merge_outcomes(
         cells=cells,
         delivery_times_s=[o.delivery_times_s for o in outcomes],
         pending_arrivals_s=[o.pending_arrivals_s for o in outcomes],
-        placed_here=orders.placed_counts(),
+        placed_here=orders.placed_counts(placed),
         horizon_s=max(c["sim_hours"] for c in cells) * 3600.0,
         wall_s=wall_s,
         config=conf,
@@ -218,7 +241,7 @@ async def run_region_live(
 
     ``processes`` > 1 spreads the FCs over that many processes (FC ``j`` in process
     ``j % processes``), each with its FCs' emulators and services in one event loop, all
-    on one clock (the same origin on the wall clock): a large region uses every core.
+    on clocks with one origin on the wall clock: a large region uses every core.
     """
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise ConfigError(f"processes must be a whole number >= 1, got {processes!r}")
@@ -246,33 +269,41 @@ async def run_region_live(
         w.start()
     outcomes: list[FcOutcome] = []
     errors: list[str] = []
+    grace_s = config.land_timeout_s + 30.0  # for the others to land and report, once halted
+    halted_at: float | None = None
     try:
-        while len(outcomes) + len(errors) < n and any(w.is_alive() for w in workers):
-            if stop is not None and stop.is_set():
-                halt.set()
+        while len(outcomes) < n:
+            if halted_at is None and (errors or (stop is not None and stop.is_set())):
+                halt.set()  # one FC failed, or the run is stopped: every FC lands and reports
+                halted_at = time.monotonic()
             got = await asyncio.to_thread(_get, results, 0.2)
             if isinstance(got, FcOutcome):
                 outcomes.append(got)
-            elif got is not None:
+                continue
+            if got is not None:
                 errors.append(got)
-        while len(outcomes) + len(errors) < n:  # what the last workers sent as they ended
-            got = await asyncio.to_thread(_get, results, 1.0)
-            if got is None:
+                continue
+            for w in workers:  # a worker killed (OOM, SIGKILL) says nothing: notice it
+                if w.exitcode not in (None, 0) and not any(e.startswith(w.name) for e in errors):
+                    errors.append(f"{w.name}: exited with code {w.exitcode}")
+            if not any(w.is_alive() for w in workers):
+                break  # all gone: nothing more will come
+            if halted_at is not None and time.monotonic() - halted_at > grace_s:
+                errors.append(f"no answer {grace_s:.0f} s after the stop")
                 break
-            (outcomes if isinstance(got, FcOutcome) else errors).append(got)
     finally:
         halt.set()
         for w in workers:
-            await asyncio.to_thread(w.join, config.land_timeout_s + 30.0)
+            await asyncio.to_thread(w.join, grace_s)
             if w.is_alive():
                 w.kill()
     if errors or len(outcomes) != n:
         raise RuntimeError(
-            f"{n - len(outcomes)} of {n} FCs did not finish: " + "; ".join(errors or ["died"])
+            f"{n - len(outcomes)} of {n} FCs did not finish: "
+            + "; ".join(errors or ["a process ended without a word"])
         )
-    return merge_outcomes(
-        config, outcomes, region_orders(config.sim), time.perf_counter() - started
-    )
+    wall_s = time.perf_counter() - started
+    return merge_outcomes(config, outcomes, region_orders(config.sim), wall_s)
 
 
 def _get(q: Any, timeout_s: float) -> Any:
@@ -315,4 +346,4 @@ def _region_worker(
     try:
         asyncio.run(main())
     except BaseException as exc:  # the parent reports it; nothing is lost silently
-        results.put(f"FCs {fcs}: {exc!r}")
+        results.put(f"{multiprocessing.current_process().name}: FCs {fcs}: {exc!r}")

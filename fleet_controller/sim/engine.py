@@ -550,6 +550,8 @@ class Simulation:
         Orders :meth:`feed` gives later must arrive at ``t_stop`` or after. ``advance(inf)``
         plays the whole trial, as :meth:`run` does.
         """
+        if t_stop != t_stop:  # NaN: every comparison is False, it would play everything
+            raise ValueError(f"advance wants a time in seconds, got {t_stop!r}")
         self._start()
         horizon = self.cfg.horizon_s
         week_ends = self._week_ends
@@ -617,10 +619,11 @@ class Simulation:
             self._lines[i] = (mu0, sg0, w[0], mu1, sg1, w[1], pol.intercept_, w[2], mu2, sg2)
 
     def order_windows(
-        self, t: float, distance_m: float, mass_kg: float
+        self, t: float, distance_m: float, mass_kg: float, *, any_bid: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:
         """Each waiting UAV's bid window in time ``(ta, tb)`` for a task ``(distance_m,
-        mass_kg)`` (as :meth:`_windows_for` computes them, for every UAV at once)."""
+        mass_kg)`` (as :meth:`_windows_for` computes them, for every UAV at once);
+        ``any_bid=False``: for bids to go now only (not reservations)."""
         n = self.cfg.uavs
         ta = np.full(n, np.inf)
         tb = np.full(n, -np.inf)
@@ -630,7 +633,7 @@ class Simulation:
             d = np.array([float(distance_m)])
             m = np.array([float(mass_kg)])
             for i in self._wait:
-                lo, hi = self._policy_window(self.agents[i], d, m, any_bid=True)
+                lo, hi = self._policy_window(self.agents[i], d, m, any_bid=any_bid)
                 a, b = self._soc_window_to_time(i, lo, hi)
                 ta[i], tb[i] = a[0], b[0]
             return ta, tb
@@ -645,7 +648,8 @@ class Simulation:
         lo = np.where(never, np.inf, lo)
         hi = np.where(w2 < 0, s_star, np.inf)
         hi = np.where(never, -np.inf, hi)
-        lo = np.where(self._reserves[idx] & (lo < 100.0), -np.inf, lo)
+        if any_bid:
+            lo = np.where(self._reserves[idx] & (lo < 100.0), -np.inf, lo)
         lo, hi = self._obs_window_to_true(lo, hi)
         s0 = self._soc0_arr[idx]
         t0 = self._t0_arr[idx]
@@ -658,14 +662,31 @@ class Simulation:
         tb[idx] = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, b_t))
         return ta, tb
 
+    def _check_arrival(self, t: float) -> None:
+        """An order fed (or asked about) at ``t`` keeps time moving forward."""
+        if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+            raise ValueError(f"an order's arrival must be a finite time in s, got {t!r}")
+        if t < self._now:
+            raise ValueError(f"order at {t!r} s arrives before sim time {self._now!r} s")
+        if self._n_orders and t < float(self._arrival[self._n_orders - 1]):
+            last = float(self._arrival[self._n_orders - 1])
+            raise ValueError(f"order at {t!r} s arrives before the last order, at {last!r} s")
+
     def offer(self, t: float, distance_m: float, mass_kg: float) -> tuple[float, Any]:
         """When this FC could deliver a new task ``(distance_m, mass_kg)`` arriving at
         ``t``: it starts once a waiting UAV is inside its bid window and every order queued
         now was advertised once before it, and flies ``distance_m`` (``inf``: none of its
         waiting UAVs would ever bid). Returns the offer and the windows, for :meth:`feed`."""
+        self._check_arrival(t)
         self.advance(t)
         windows = self.order_windows(t, distance_m, mass_kg)
-        ta, tb = windows
+        # A reservation bid (the widened window) waits for its charge: the offer is when
+        # the UAV would bid to go, its policy's own window.
+        ta, tb = (
+            self.order_windows(t, distance_m, mass_kg, any_bid=False)
+            if self._reserves.any()
+            else windows
+        )
         start = np.maximum(ta, t)
         ok = start <= tb
         if not ok.any():
@@ -686,10 +707,7 @@ class Simulation:
 
         ``windows`` from :meth:`offer` at the same instant saves computing them again.
         """
-        if arrival_s < self._now or (
-            self._n_orders and arrival_s < float(self._arrival[self._n_orders - 1])
-        ):
-            raise ValueError(f"order at {arrival_s!r} s arrives before sim time {self._now!r} s")
+        self._check_arrival(arrival_s)
         self.advance(arrival_s)
         k = self._n_orders
         self._grow(k + 1)

@@ -56,13 +56,12 @@ def _auction(
     empty = tuple(np.empty(0) for _ in range(4))
     sims = [Simulation(c, schedule=empty, **kwargs) for c in cells]  # type: ignore[arg-type]
     reach = config.distance_max_m
-    dist = orders.distances_m
     nearest = orders.fc
     fc = np.empty_like(nearest)
     for k in range(orders.arrival_s.size):
         t = float(orders.arrival_s[k])
         mass = float(orders.mass_kg[k])
-        row = dist[k]
+        row = orders.distances_from_fcs(k)
         best = (math.inf, math.inf, int(nearest[k]), None)
         for j in np.flatnonzero(row <= reach):
             j = int(j)

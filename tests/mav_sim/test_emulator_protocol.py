@@ -259,6 +259,6 @@ async def test_batt_soc_comes_once_per_battery_status_or_at_its_own_rate(
         assert await _in_thread(ask, 147, 20_000) == ACCEPTED  # BATTERY_STATUS at 50 Hz
         battery, soc = await _in_thread(count, 100)
         assert abs(soc - battery) <= 3  # one BATT_SOC with each
-        assert await _in_thread(ask, 251, 20_000) == ACCEPTED  # BATT_SOC at 50 Hz as well
-        battery, soc = await _in_thread(count, 100)
-        assert abs(soc - battery) <= 10, (battery, soc)  # its own stream only: not twice
+        assert await _in_thread(ask, 251, 200_000) == ACCEPTED  # BATT_SOC alone, at 5 Hz
+        battery, soc = await _in_thread(count, 200)
+        assert soc <= battery / 5, (battery, soc)  # its own rate (about 1 in 10), not each
