@@ -366,3 +366,19 @@ def test_fleet_run_with_one_fc_is_the_papers_run() -> None:
         check=False,
     )
     assert bad.returncode == 2 and "needs --fcs N with N > 1" in bad.stderr, bad.stderr
+
+
+def test_a_regions_events_name_the_regions_orders_and_uavs() -> None:
+    from fleet_controller.sim.region import run_region
+
+    cfg = SimConfig.from_mapping({"fcs": 3, "uavs": 4, "tau_min": 20.0, "weeks": 0.1, "seed": 8})
+    result = run_region(cfg, record_events=True)
+    orders = region_orders(cfg)
+    placed = [e for e in result.events if e[1] == "order"]
+    assert len(placed) == result.metrics["orders"] == orders.fc.size
+    for t, _, _, k, *_ in placed:  # each order event at its order's arrival, once
+        assert t == orders.arrival_s[k]
+    assert sorted(e[3] for e in placed) == list(range(orders.fc.size))
+    uavs = {e[2] for e in result.events if e[2] >= 0}
+    assert uavs <= set(range(12)) and len(uavs) > 4  # ids across the region
+    assert [e[0] for e in result.events] == sorted(e[0] for e in result.events)
