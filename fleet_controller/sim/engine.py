@@ -185,6 +185,7 @@ class Simulation:
         self._reserves = np.array([bool(a.reservations) for a in self.agents], dtype=bool)
         self._soc0_arr = np.full(n, 100.0)
         self._t0_arr = np.zeros(n)
+        self._stale_lines: set[int] = set()  # rows to reread (a refresh: landed, or start)
         self._started: float | None = None
         self._week_ends: list[float] = []
         self._wk = 0
@@ -268,9 +269,7 @@ class Simulation:
         That is every unfinished order (queued, or in flight and maybe re-queued later) and
         the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
         """
-        self._line(i)
-        self._soc0_arr[i] = self._soc0[i]
-        self._t0_arr[i] = self._t0[i]
+        self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
         end = min(self._n_orders, self._next_order + _CHUNK)
         known = self.fc.queue.ids()
         known += [a.attempt.order_id for a in self.agents if a.attempt is not None]
@@ -637,6 +636,11 @@ class Simulation:
                 a, b = self._soc_window_to_time(i, lo, hi)
                 ta[i], tb[i] = a[0], b[0]
             return ta, tb
+        for i in self._stale_lines:
+            self._line(i)
+            self._soc0_arr[i] = self._soc0[i]
+            self._t0_arr[i] = self._t0[i]
+        self._stale_lines.clear()
         idx = np.fromiter(self._wait, dtype=np.intp, count=len(self._wait))
         mu0, sg0, w0, mu1, sg1, w1, b, w2, mu2, sg2 = self._lines[idx].T
         a = (distance_m - mu0) / sg0 * w0 + (mass_kg - mu1) / sg1 * w1 + b
