@@ -12,16 +12,18 @@ strict as its real autopilot (``docs/autopilots.md`` lists what is reproduced)::
 Vehicle ``i`` sends to ``host:(base_port + i)`` (PX4 SITL layout), or with ``port=P`` all
 vehicles share ``host:P``, or with ``tcp_port=P`` vehicle ``i`` serves TCP ``P + 10 i``
 (ArduPilot SITL layout). See :class:`EmulatorConfig` for every option. Landed states are
-the dialect's ``MAV_LANDED_STATE_*`` values (``VehicleState.landed_state``).
+the dialect's ``MAV_LANDED_STATE_*`` values (``VehicleState.landed_state``). Every
+vehicle's home is ``DEFAULT_HOME`` (CMAC, ArduPilot SITL's) unless the config says otherwise.
 """
 
 from energy.geo import LocalFrame, offset_latlon
-from mav_sim._config import AUTOPILOTS, EmulatorConfig, TelemetryRates
+from mav_sim._config import AUTOPILOTS, DEFAULT_HOME, EmulatorConfig, TelemetryRates
 from mav_sim._fleet import EmulatedFleet, Endpoint, SimClock
 from mav_sim._vehicle import INJECTIONS, EmulatedVehicle, VehicleState
 
 __all__ = [
     "AUTOPILOTS",
+    "DEFAULT_HOME",
     "INJECTIONS",
     "EmulatedFleet",
     "EmulatedVehicle",

@@ -35,8 +35,9 @@ ENERGY = [
     "soc_after_flight",
 ]  # fmt: skip
 MAV_SIM = [
-    "AUTOPILOTS", "INJECTIONS", "EmulatedFleet", "EmulatedVehicle", "EmulatorConfig",
-    "Endpoint", "LocalFrame", "SimClock", "TelemetryRates", "VehicleState", "offset_latlon",
+    "AUTOPILOTS", "DEFAULT_HOME", "INJECTIONS", "EmulatedFleet", "EmulatedVehicle",
+    "EmulatorConfig", "Endpoint", "LocalFrame", "SimClock", "TelemetryRates", "VehicleState",
+    "offset_latlon",
 ]  # fmt: skip
 
 

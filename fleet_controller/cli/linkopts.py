@@ -48,6 +48,20 @@ def pair_arg(option: str, form: str = "LOW,HIGH") -> Callable[[str], tuple[float
     return parse
 
 
+def add_flight_rates_argument(group: Any) -> None:
+    """``--flight-rates BATT,POS``, for ``fleet run`` and ``fleet agent``."""
+    from fleet_controller.core.vehicle import FLIGHT_RATES_HZ
+
+    battery, position = FLIGHT_RATES_HZ
+    group.add_argument(
+        "--flight-rates",
+        type=pair_arg("--flight-rates", "BATT,POS"),
+        metavar="BATT,POS",
+        help="telemetry asked of a flying vehicle, Hz wall clock (battery; position and "
+        f"status); lower them for large fleets (default {battery:g},{position:g})",
+    )
+
+
 def check_backend_tlog(backend: str, tlog: str | None) -> None:
     """The MAVSDK backend records no controller-side tlog: say so instead of ignoring it."""
     if backend == "mavsdk" and tlog:

@@ -14,10 +14,10 @@ from typing import IO, Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import (
+    add_flight_rates_argument,
     add_signing_arguments,
     check_backend_tlog,
     home_arg,
-    pair_arg,
     signing_from_args,
 )
 from fleet_controller.cli.sim import add_config_arguments, config_from_args, format_summary
@@ -380,13 +380,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="with --fcs: run the FCs in P processes (FC j in process j mod P), each with "
         "its fleets' emulators; for large regions, one per core",
     )
-    r.add_argument(
-        "--flight-rates",
-        type=pair_arg("--flight-rates", "BATT,POS"),
-        metavar="BATT,POS",
-        help="telemetry asked of a flying vehicle, Hz wall clock (battery; position and "
-        "status); lower them for large fleets (default 50,20)",
-    )
+    add_flight_rates_argument(r)
     r.add_argument("--state-dir", metavar="DIR", help="save/resume each agent's policy here")
     r.add_argument("--orders-file", metavar="FILE", help="JSON lines of extra orders (tailed)")
     r.add_argument("--store", metavar="FILE.sqlite", help="keep the FC's orders in SQLite")

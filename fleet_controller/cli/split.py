@@ -18,10 +18,10 @@ from typing import Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
 from fleet_controller.cli.linkopts import (
+    add_flight_rates_argument,
     add_signing_arguments,
     check_backend_tlog,
     home_arg,
-    pair_arg,
     signing_from_args,
 )
 from fleet_controller.cli.run import print_result
@@ -332,13 +332,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     g.add_argument(
         "--tlog", metavar="FILE", help="record this agent's MAVLink traffic, both directions"
     )
-    g.add_argument(
-        "--flight-rates",
-        type=pair_arg("--flight-rates", "BATT,POS"),
-        metavar="BATT,POS",
-        help="telemetry asked of the vehicle in flight, Hz wall clock (battery; position and "
-        "status; default 50,20)",
-    )
+    add_flight_rates_argument(g)
     add_signing_arguments(g)
     g.add_argument(
         "--vehicle-backend",

@@ -79,18 +79,9 @@ def summarize(
     }
 
 
-#: Per-FC keys of a region's record (``fcs``), besides the FC's position and fleet.
-FC_KEYS = (
-    "orders",
-    "delivered",
-    "aborted",
-    "lost",
-    "delivery_time_median_min",
-    "delivery_time_mean_min",
-    "pending",
-    "backlog_age_h_by_week",
-    "decision_accuracy_by_week",
-)
+#: Per-FC keys of a region's record (``fcs``), besides the FC's position and fleet: the
+#: summary record's measures.
+FC_KEYS = tuple(k for k in METRIC_KEYS if k not in ("sim_hours", "wall_s", "config"))
 
 
 def summarize_region(

@@ -21,6 +21,11 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
 
+#: What a flying vehicle is asked to send (battery; position and status; Hz wall clock):
+#: at 200x a battery sample every 4 sim s, and the agents predict the abort and the
+#: arrival between samples. Back at the FC the agents ask for less.
+FLIGHT_RATES_HZ: tuple[float, float] = (50.0, 20.0)
+
 __all__ = [
     "BatterySample",
     "LandedState",

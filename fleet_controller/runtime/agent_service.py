@@ -35,7 +35,7 @@ from fleet_controller.core.mission import (
     coming_down,
 )
 from fleet_controller.core.policy import LinearSvmPolicy
-from fleet_controller.core.vehicle import LandedState, Vehicle
+from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, LandedState, Vehicle
 from fleet_controller.runtime.clock import Clock
 from fleet_controller.transports.bus import Bus
 
@@ -159,7 +159,7 @@ class AgentService:
         arrive_tolerance_m: float = 2.0,
         state_path: str | Path | None = None,
         status_period_s: float = 1.0,
-        flight_rates_hz: tuple[float, float] = (50.0, 20.0),
+        flight_rates_hz: tuple[float, float] = FLIGHT_RATES_HZ,
         ground_rates_hz: tuple[float, float] | None = None,
         on_change: Callable[[AgentService], None] | None = None,
         mission_limits: MissionLimits | None = None,

@@ -42,7 +42,7 @@ from fleet_controller.core.messages import UavState
 from fleet_controller.core.metrics import summarize
 from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule
 from fleet_controller.core.validation import check_number
-from fleet_controller.core.vehicle import LandedState, Vehicle
+from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, LandedState, Vehicle
 from fleet_controller.runtime.agent_service import AgentService
 from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fc_service import FcService
@@ -73,11 +73,6 @@ log = logging.getLogger("fleet_controller.runtime.fleet")
 #: command latency would make it fall short (Sec. 5.3 studies 0.55-0.7 as safety margins).
 LIVE_DEFAULT_XI = 0.55
 
-#: What a flying vehicle is asked to send (battery and position/status, Hz wall clock):
-#: at 200x a battery sample every 4 sim s, and the agents predict the abort and the
-#: arrival between samples.
-FLIGHT_RATES_HZ = (50.0, 20.0)
-
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LiveConfig:
@@ -102,7 +97,7 @@ class LiveConfig:
     vehicle_backend: str = "mavlink"
     land_timeout_s: float = 60.0
     #: telemetry a flying vehicle is asked for (battery, position and status Hz, wall
-    #: clock); None: :data:`FLIGHT_RATES_HZ` (see :func:`flight_rates`)
+    #: clock); None: :data:`fleet_controller.core.vehicle.FLIGHT_RATES_HZ`
     flight_rates_hz: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:

@@ -37,6 +37,7 @@ from fleet_controller.core.metrics import summarize_region
 from fleet_controller.core.region import RegionOrders, cell_configs, region_orders
 from fleet_controller.runtime.clock import ScaledClock
 from fleet_controller.runtime.fleet import LiveConfig, LiveRun, fleet_metrics, open_fleet
+from mav_sim import DEFAULT_HOME
 
 __all__ = [
     "FcOutcome",
@@ -48,9 +49,6 @@ __all__ = [
     "region_metrics",
     "run_region_live",
 ]
-
-#: CMAC, ArduPilot SITL's home and the emulator's default.
-_DEFAULT_HOME = (-35.363262, 149.165237, 584.0)
 
 
 def _suffixed(path: str | None, j: int) -> str | None:
@@ -85,8 +83,8 @@ def cell_live_config(config: LiveConfig, j: int, *, default_home: bool = True) -
     cell = cell_configs(sim)[j]
     if config.home is None and (not default_home or (east, north) == (0.0, 0.0)):
         return dataclasses.replace(config, sim=cell)  # at the origin, or not known here
-    home = tuple(config.home) if config.home is not None else _DEFAULT_HOME
-    alt = home[2] if len(home) == 3 else _DEFAULT_HOME[2]
+    home = tuple(config.home) if config.home is not None else DEFAULT_HOME
+    alt = home[2] if len(home) == 3 else DEFAULT_HOME[2]
     lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
     return dataclasses.replace(config, sim=cell, home=(lat, lon, alt))
 

@@ -594,7 +594,6 @@ class Simulation:
         if need <= cap:
             return
         new = max(need, 2 * cap, 64)
-        n = self.cfg.uavs
 
         def grown(a: np.ndarray, fill: float) -> np.ndarray:
             out = np.full((new, *a.shape[1:]), fill)
@@ -605,8 +604,8 @@ class Simulation:
         self._dist = grown(self._dist, 0.0)
         self._mass = grown(self._mass, 0.0)
         self._bearing = grown(self._bearing, 0.0)
-        self._ta = grown(self._ta, math.inf) if self._ta.size else np.full((new, n), np.inf)
-        self._tb = grown(self._tb, -math.inf) if self._tb.size else np.full((new, n), -np.inf)
+        self._ta = grown(self._ta, math.inf)  # (orders, UAVs): rows grow, columns stay
+        self._tb = grown(self._tb, -math.inf)
         self._offsets = np.arange(new + 1) * self._period
 
     def _line(self, i: int) -> None:
