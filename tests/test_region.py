@@ -297,10 +297,13 @@ def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
     [
         (["--routing", "auction"], "--routing auction runs in the fast simulator"),
         (["--web", "127.0.0.1:0"], "--web shows one FC"),
-        (["--base-port", "40000"], "--base-port takes one FC"),
+        (["--base-port", "FREE"], "--base-port takes one FC"),
     ],
 )
 def test_fleet_run_refuses_what_several_fcs_cannot_do_yet(extra, match) -> None:
+    from fleet_controller.runtime.live import free_udp_base_port
+
+    extra = [str(free_udp_base_port(1)) if x == "FREE" else x for x in extra]
     out = subprocess.run(
         [*FLEET, "run", "--fcs", "2", "--vehicles", "2", "--hours", "0.01", *extra],
         capture_output=True,
@@ -343,7 +346,10 @@ async def test_a_region_whose_processes_fail_says_why() -> None:
     from fleet_controller.runtime.region import run_region_live
 
     sim = SimConfig.from_mapping({"fcs": 2, "uavs": 1, "tau_min": 8.0, "seed": 5})
-    cfg = LiveConfig(sim=sim, hours=0.1, speedup=100.0, base_port=40000)
+    from fleet_controller.runtime.live import free_udp_base_port
+
+    # refused before anything binds; a free port all the same
+    cfg = LiveConfig(sim=sim, hours=0.1, speedup=100.0, base_port=free_udp_base_port(1))
     with pytest.raises(RuntimeError, match=r"2 of 2 FCs did not finish: .*--base-port"):
         await run_region_live(cfg, processes=2)
 

@@ -655,8 +655,7 @@ async def test_two_fcs_each_with_its_fleet_on_its_own_prefix(
     region = ["--fcs", "2", "--fc-spacing", "5000"]
     sim = _sim().replace(fcs=((-2500.0, 0.0), (2500.0, 0.0)))
     cells = cell_configs(sim)
-    default = mav_sim.EmulatorConfig()  # the FC's home when --home is not given: CMAC
-    home = (default.home_lat_deg, default.home_lon_deg)
+    home = mav_sim.DEFAULT_HOME  # CMAC, where --home is not given
     async with contextlib.AsyncExitStack() as stack:
         fcs = []
         agents: list[list[subprocess.Popen[bytes]]] = []
@@ -693,10 +692,20 @@ async def test_two_fcs_each_with_its_fleet_on_its_own_prefix(
                 )
             store = tmp_path / f"fc{j}.sqlite"
             fcs.append(procs.spawn(f"fc{j}", *fc_argv(url, store, *region, "--fc-index", str(j))))
+        # As an operator would: once an FC is done, its agents land at once (an agent left
+        # running would fly a mission its FC never hears of).
+        deadline = time.monotonic() + HANG_S
+        running = set(range(len(fcs)))
+        while running:
+            for j in sorted(running):
+                if fcs[j].poll() is not None:
+                    for p in agents[j]:
+                        p.send_signal(signal.SIGTERM)
+                    running.discard(j)
+            assert time.monotonic() < deadline, "hang: an FC did not reach its horizon"
+            await asyncio.sleep(0.02)
         for j, fc in enumerate(fcs):
-            assert await procs.wait(fc) == 0, procs.log(f"fc{j}")
-            for p in agents[j]:  # as an operator would: the FC is done, its agents land
-                p.send_signal(signal.SIGTERM)
+            assert fc.returncode == 0, procs.log(f"fc{j}")
             for p in agents[j]:
                 await procs.wait(p)
         await procs.stop_all()
