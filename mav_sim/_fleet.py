@@ -27,6 +27,7 @@ import numpy as np
 
 from mav_sim._config import EmulatorConfig
 from mav_sim._link import Link, Tlog, mavlink2, setup_signing
+from mav_sim._mission import MAX_ITEMS, MissionItem, MissionUpload
 from mav_sim._profiles import PROFILES
 from mav_sim._tcp import FanOut, TcpSerial
 from mav_sim._vehicle import INJECTIONS, EmulatedVehicle, VehicleState
@@ -389,6 +390,13 @@ class EmulatedFleet:
             vehicle.mav.statustext_send(severity, text.encode()[:50])
             if severity == M.MAV_SEVERITY_EMERGENCY:
                 self.send_now(vehicle, MSG_HEARTBEAT)
+        while vehicle.mission_out and not vehicle.silent:
+            msg_id, seq = vehicle.mission_out.pop(0)
+            if msg_id == M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
+                vehicle.mav.mission_item_reached_send(seq)
+            else:
+                vehicle.mav.mission_current_send(seq, len(vehicle.mission))
+            self.messages_sent += 1
 
     async def _telemetry_loop(self) -> None:
         heap = self._heap
@@ -408,6 +416,8 @@ class EmulatedFleet:
                     continue
                 v.advance_to(sim_now)
                 self.send_now(v, msg_id)
+                if v.events or v.mission_out:  # what the advance made it say, now
+                    self._flush_events(v)
                 period = self._period[key]
                 nxt = due + period
                 if nxt < now:  # fell behind (e.g. a stalled loop): skip, never burst
@@ -426,7 +436,7 @@ class EmulatedFleet:
                 if v.needs_advance:
                     v.advance_to(sim_now)
                 v.check_timers(wall)
-                if v.events:
+                if v.events or v.mission_out:
                     self._flush_events(v)
             await asyncio.sleep(_PHYSICS_PERIOD_S)
 
@@ -460,7 +470,7 @@ class EmulatedFleet:
             if v.lost or v.silent:
                 continue  # a lost (or silenced) vehicle answers nothing
             self._dispatch(v, msg, msg_id, src_sys, src_comp)
-            if v.events:
+            if v.events or v.mission_out:
                 self._flush_events(v)
 
     def _dispatch(
@@ -501,6 +511,8 @@ class EmulatedFleet:
         elif msg_id == M.MAVLINK_MSG_ID_PING:
             if msg.target_system == 0:
                 mav.ping_send(msg.time_usec, msg.seq, src_sys, src_comp)
+        elif msg_id in _MISSION_MESSAGES:
+            self._mission_message(v, msg, msg_id, src_sys, src_comp)
         elif msg_id == M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM:  # legacy: position + status
             rate = msg.req_message_rate if msg.start_stop else 0
             max_hz = self.config.telemetry_rates.max_rate_hz
@@ -532,11 +544,84 @@ class EmulatedFleet:
             else:
                 self.send_now(v, msg_id)
 
+    def _mission_message(
+        self, v: EmulatedVehicle, msg: Any, msg_id: int, src_sys: int, src_comp: int
+    ) -> None:
+        """The mission protocol (see :mod:`mav_sim._mission`)."""
+        mav = v.mav
+        mission_type = getattr(msg, "mission_type", M.MAV_MISSION_TYPE_MISSION)
+        if msg_id == M.MAVLINK_MSG_ID_MISSION_SET_CURRENT:
+            if not v.set_mission_current(int(msg.seq)):
+                v.mission_out.append((M.MAVLINK_MSG_ID_MISSION_CURRENT, v.mission_current))
+            return
+        if mission_type != M.MAV_MISSION_TYPE_MISSION:
+            if msg_id != M.MAVLINK_MSG_ID_MISSION_ACK:
+                mav.mission_ack_send(src_sys, src_comp, M.MAV_MISSION_UNSUPPORTED, mission_type)
+            return
+        if msg_id == M.MAVLINK_MSG_ID_MISSION_COUNT:
+            count = int(msg.count)
+            if count > MAX_ITEMS:
+                mav.mission_ack_send(src_sys, src_comp, M.MAV_MISSION_NO_SPACE)
+                return
+            if count == 0:
+                v.upload = None
+                v.set_mission([])
+                mav.mission_ack_send(src_sys, src_comp, M.MAV_MISSION_ACCEPTED)
+                return
+            v.upload = MissionUpload((src_sys, src_comp), count)
+            mav.mission_request_int_send(src_sys, src_comp, 0)
+        elif msg_id in (M.MAVLINK_MSG_ID_MISSION_ITEM_INT, M.MAVLINK_MSG_ID_MISSION_ITEM):
+            up = v.upload
+            item = MissionItem.from_message(msg, degrees=msg_id == M.MAVLINK_MSG_ID_MISSION_ITEM)
+            if up is None or up.partner != (src_sys, src_comp):
+                if up is None and item.seq == len(v.mission) - 1:  # our last ACK was lost
+                    mav.mission_ack_send(src_sys, src_comp, M.MAV_MISSION_ACCEPTED)
+                return
+            result = up.take(item)
+            if result is None:
+                mav.mission_request_int_send(src_sys, src_comp, up.expected)
+                return
+            v.upload = None
+            if result == M.MAV_MISSION_ACCEPTED:
+                v.set_mission(up.items)
+            mav.mission_ack_send(src_sys, src_comp, result)
+        elif msg_id == M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL:
+            v.upload = None
+            v.set_mission([])
+            mav.mission_ack_send(src_sys, src_comp, M.MAV_MISSION_ACCEPTED)
+        elif msg_id == M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
+            mav.mission_count_send(src_sys, src_comp, len(v.mission))
+        elif msg_id in (M.MAVLINK_MSG_ID_MISSION_REQUEST_INT, M.MAVLINK_MSG_ID_MISSION_REQUEST):
+            seq = int(msg.seq)
+            if 0 <= seq < len(v.mission):
+                it = v.mission[seq]
+                mav.mission_item_int_send(
+                    src_sys, src_comp, it.seq, it.frame, it.command,
+                    int(seq == v.mission_current), it.autocontinue,
+                    it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z,
+                )  # fmt: skip
+            else:
+                mav.mission_ack_send(src_sys, src_comp, M.MAV_MISSION_INVALID_SEQUENCE)
+
     def _send_param(self, v: EmulatedVehicle, name: str) -> None:
         v.mav.param_value_send(
             name.encode(), v.params[name], 9, len(v.param_order), v.param_order.index(name)
         )
 
+
+_MISSION_MESSAGES = frozenset(
+    {
+        M.MAVLINK_MSG_ID_MISSION_COUNT,
+        M.MAVLINK_MSG_ID_MISSION_ITEM_INT,
+        M.MAVLINK_MSG_ID_MISSION_ITEM,
+        M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL,
+        M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST,
+        M.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+        M.MAVLINK_MSG_ID_MISSION_REQUEST,
+        M.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
+        M.MAVLINK_MSG_ID_MISSION_ACK,
+    }
+)
 
 _LEGACY_STREAMS = (
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,

@@ -33,6 +33,7 @@ class Behaviour(enum.Enum):
     TAKEOFF = "takeoff"
     RTL = "rtl"
     LAND = "land"
+    MISSION = "mission"  # fly the uploaded mission (ArduPilot AUTO, PX4 AUTO.MISSION)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -55,6 +56,7 @@ class AutopilotProfile:
     hold_mode: str
     rtl_mode: str
     land_mode: str
+    mission_mode: str
     takeoff_alt_is_amsl: bool
     takeoff_needs_guided: bool
     no_arm_modes: frozenset[str]
@@ -102,6 +104,12 @@ class AutopilotProfile:
     #: PX4 holds for COM_FAIL_ACT_T before a failsafe action
     failsafe_hold_param: str | None = None
     software_version: int = 0
+    #: item 0 of a mission is home (ArduPilot: it is overwritten and never flown); the
+    #: mission goes back to its first item at disarming (ArduPilot SITL, seen)
+    mission_home_item: bool = False
+    #: MISSION_CURRENT is sent whenever the item changes (PX4); ArduPilot sends it only in
+    #: its streams or on request, and says MISSION_ITEM_REACHED (seen on SITL)
+    mission_current_on_change: bool = True
 
     def mode_name(self, custom_mode: int) -> str | None:
         """The mode name for a ``custom_mode`` value, or None if unknown."""
@@ -156,6 +164,7 @@ _PX4 = AutopilotProfile(
         "AUTO.READY": (_px4(4, 1), Behaviour.HOLD),
         "AUTO.TAKEOFF": (_px4(4, 2), Behaviour.TAKEOFF),
         "AUTO.LOITER": (_px4(4, 3), Behaviour.GUIDED),
+        "AUTO.MISSION": (_px4(4, 4), Behaviour.MISSION),
         "AUTO.RTL": (_px4(4, 5), Behaviour.RTL),
         "AUTO.LAND": (_px4(4, 6), Behaviour.LAND),
         "ACRO": (_px4(5), Behaviour.HOLD),
@@ -168,6 +177,7 @@ _PX4 = AutopilotProfile(
     hold_mode="AUTO.LOITER",
     rtl_mode="AUTO.RTL",
     land_mode="AUTO.LAND",
+    mission_mode="AUTO.MISSION",
     offboard_mode="OFFBOARD",
     takeoff_alt_is_amsl=True,
     takeoff_needs_guided=False,
@@ -232,7 +242,7 @@ _ARDUPILOT = AutopilotProfile(
         "STABILIZE": (0, Behaviour.HOLD),
         "ACRO": (1, Behaviour.HOLD),
         "ALT_HOLD": (2, Behaviour.HOLD),
-        "AUTO": (3, Behaviour.HOLD),
+        "AUTO": (3, Behaviour.MISSION),
         "GUIDED": (4, Behaviour.GUIDED),
         "LOITER": (5, Behaviour.HOLD),
         "RTL": (6, Behaviour.RTL),
@@ -248,6 +258,7 @@ _ARDUPILOT = AutopilotProfile(
     hold_mode="LOITER",
     rtl_mode="RTL",
     land_mode="LAND",
+    mission_mode="AUTO",
     takeoff_alt_is_amsl=False,
     takeoff_needs_guided=True,
     no_arm_modes=frozenset({"RTL", "LAND", "AUTO", "SMART_RTL", "CIRCLE"}),
@@ -303,6 +314,8 @@ _ARDUPILOT = AutopilotProfile(
     gcs_by_sysid=True,
     failsafe_hold_param=None,
     software_version=0x040700FF,
+    mission_home_item=True,
+    mission_current_on_change=False,
 )
 
 #: The personalities by name.

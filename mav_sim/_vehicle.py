@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from energy import Battery, FlightRates, LocalFrame, draw, leg_times_s, move
+from mav_sim._mission import NAV_COMMANDS, MissionItem, MissionUpload
 from mav_sim._pack import CELLS, pack_voltage_v
 from mav_sim._profiles import AutopilotProfile, Behaviour
 
@@ -65,6 +66,7 @@ STREAMABLE: frozenset[int] = frozenset(
         M.MAVLINK_MSG_ID_HOME_POSITION,
         M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
         M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
+        M.MAVLINK_MSG_ID_MISSION_CURRENT,
     }
 )
 
@@ -112,6 +114,7 @@ _CAPABILITIES = (
     | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 )
 _EKF_GOOD = (
     M.EKF_ATTITUDE
@@ -255,6 +258,14 @@ class EmulatedVehicle:
         self.gcs_failsafe = False
         #: injected ACK overrides: [command or None, result, count left]
         self.ack_overrides: list[list[Any]] = []
+        #: the uploaded mission, the item flown (MISSION_CURRENT) and, for a NAV_LAND, its
+        #: stage (0 fly there, 1 descend)
+        self.mission: list[MissionItem] = []
+        self.mission_current = 0
+        self._land_stage = 0
+        #: mission messages to send now: (msg id, seq) for MISSION_CURRENT/ITEM_REACHED
+        self.mission_out: list[tuple[int, int]] = []
+        self.upload: MissionUpload | None = None  # an upload in progress
         self.params: dict[str, float] = dict(profile.params)
         self.params.update({"SIM_PAYLOAD_KG": 0.0, "SIM_BATT_SOH": float(soh)})
         if "BATT_CAPACITY" in self.params:
@@ -505,10 +516,11 @@ class EmulatedVehicle:
                 return
             self._apply_charge()
             before = (self.landed_state, self.mode, self.armed, self.rtl_stage, self._timer_key())
+            item = (self.mission_current, self._land_stage)
             self._t += self._step(dt)
             if (self.landed_state, self.mode, self.armed, self.rtl_stage, self._timer_key()) != (
                 before
-            ):
+            ) or item != (self.mission_current, self._land_stage):
                 return  # an event: let advance_to look at the timers again
 
     def _timer_key(self) -> tuple[Any, ...]:
@@ -541,8 +553,11 @@ class EmulatedVehicle:
         times = [t for t in (th, tv) if t > 0.0]
         if not times:  # at the target: take the zero-time transition, if any, first
             before = (self.target, self.landed_state, self.mode, self.rtl_stage, self.armed)
+            item = (self.mission_current, self._land_stage)
             self._on_arrival(vertical_done=True, all_done=True)
-            if (self.target, self.landed_state, self.mode, self.rtl_stage, self.armed) != before:
+            if (self.target, self.landed_state, self.mode, self.rtl_stage, self.armed) != (
+                before
+            ) or item != (self.mission_current, self._land_stage):
                 return 0.0
             if not self.airborne:
                 return 0.0
@@ -608,6 +623,8 @@ class EmulatedVehicle:
                 self._touchdown()
         elif behaviour is Behaviour.LAND and self.u <= _EPS_M:
             self._touchdown()
+        elif behaviour is Behaviour.MISSION:
+            self._mission_arrival()
 
     def _rtl_descend(self) -> None:
         self.rtl_stage = 3
@@ -634,6 +651,8 @@ class EmulatedVehicle:
         self._spool_end_t = self._spool_target = None
         self._touchdown_t = None
         self._takeoff_armed_mode = False
+        if self.profile.mission_home_item and self.mission:  # ArduPilot resets its mission
+            self._set_current(self._first_item())
         after = self.profile.mode_after_landing
         landing_modes = (self.profile.takeoff_mode, self.profile.rtl_mode, self.profile.land_mode)
         if after is not None and self.mode in landing_modes:
@@ -878,6 +897,13 @@ class EmulatedVehicle:
         if name == self.mode:
             return ACCEPTED  # idempotent: retries and repeats change nothing
         behaviour = self.profile.behaviour(name)
+        if behaviour is Behaviour.MISSION and not self._mission_flyable():
+            self._say(
+                "Mission rejected: no mission"
+                if self.profile.name == "px4"
+                else ("Mode change to AUTO failed: no mission")
+            )
+            return self.profile.mode_denied_result
         stale = self.last_setpoint is None or self._wall() - self.last_setpoint_wall_s > 1.0
         if name == self.profile.offboard_mode and stale:
             self._say("Offboard denied: no setpoint stream")
@@ -900,7 +926,112 @@ class EmulatedVehicle:
         elif behaviour is Behaviour.LAND:
             self.landed_state = LANDING
             self.target = (self.n, self.e, 0.0)
+        elif behaviour is Behaviour.MISSION:
+            if self.landed_state == TAKEOFF:
+                self.landed_state = IN_AIR
+            if self._start_item() != self.mission_current:
+                self._set_current(self._start_item())
+            self._run_mission()
         return ACCEPTED
+
+    # ------------------------------------------------------------------ missions
+
+    def _first_item(self) -> int:
+        return 1 if self.profile.mission_home_item and len(self.mission) > 1 else 0
+
+    def _start_item(self) -> int:
+        """Where the mission mode starts: the current item, past ArduPilot's home item;
+        from the start again once flown to its end."""
+        if self.mission_current >= len(self.mission):
+            return self._first_item()
+        return max(self.mission_current, self._first_item())
+
+    def _mission_flyable(self) -> bool:
+        start = 1 if self.profile.mission_home_item else 0
+        return any(it.command in NAV_COMMANDS for it in self.mission[start:])
+
+    def set_mission(self, items: list[MissionItem]) -> None:
+        """A mission was uploaded: it replaces the last one and is flown from its start."""
+        self.advance_to(self._sim())
+        self.mission = list(items)
+        self._set_current(0)  # ArduPilot: its home item until the mission mode starts
+        if self.behaviour is Behaviour.MISSION and self.airborne and not self.falling:
+            self._run_mission()
+
+    def set_mission_current(self, seq: int) -> bool:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT: fly item ``seq`` next (in the
+        mission mode at once). False if there is no such item."""
+        self.advance_to(self._sim())
+        if not 0 <= seq < len(self.mission):
+            return False
+        if self.profile.mission_home_item and seq == 0:
+            seq = self._first_item()
+        self._set_current(seq)
+        if self.behaviour is Behaviour.MISSION and self.airborne and not self.falling:
+            self._run_mission()
+        return True
+
+    def _set_current(self, seq: int) -> None:
+        self._land_stage = 0
+        self.mission_current = seq
+        if self.profile.mission_current_on_change:
+            self.mission_out.append((M.MAVLINK_MSG_ID_MISSION_CURRENT, seq))
+
+    def _item_target(self, it: MissionItem) -> tuple[float, float, float]:
+        """Where an item points, in the local frame (lat/lon 0: here; altitude 0 in a
+        relative frame: the altitude it is at, as ArduPilot reads it)."""
+        if it.x == 0 and it.y == 0:
+            n, e = self.n, self.e
+        else:
+            n, e = self.frame.to_local(it.lat_deg, it.lon_deg)
+        if it.frame in _RELATIVE_FRAMES:
+            u = it.z if it.z > 0 else self.u
+        else:
+            u = it.z - self.config.home_alt_m
+        return n, e, u
+
+    def _run_mission(self) -> None:
+        """Fly the current item: set its target, or do it and go on (DO commands)."""
+        while self.mission_current < len(self.mission):
+            it = self.mission[self.mission_current]
+            cmd = it.command
+            if cmd == M.MAV_CMD_NAV_WAYPOINT:
+                self._set_target(*self._item_target(it))
+                return
+            if cmd == M.MAV_CMD_NAV_TAKEOFF:
+                self.target = (self.n, self.e, max(self.u, self._item_target(it)[2]))
+                return
+            if cmd in (M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+                self._land_stage = 0
+                if cmd == M.MAV_CMD_NAV_LAND:
+                    n, e, _ = self._item_target(it)
+                else:  # the emulator's RTL item: home at the altitude it is at, then down
+                    n, e = self.home_ne
+                self.target = (n, e, self.u)
+                return
+            if cmd == M.MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.param2) and it.param2 > 0:
+                self._set_setting("speed_m_s", it.param2)
+            self._set_current(self.mission_current + 1)  # a DO command is done at once
+        self._hold_here()  # the mission is over: hold where it ended
+
+    def _mission_arrival(self) -> None:
+        if self.mission_current >= len(self.mission):
+            return
+        seq = self.mission_current
+        it = self.mission[seq]
+        if it.command in (M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+            if self._land_stage == 0:
+                self._land_stage = 1
+                self.landed_state = LANDING
+                self.target = (self.n, self.e, 0.0)
+            elif self.u <= _EPS_M:
+                self._land_stage = 0
+                self.mission_out.append((M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, seq))
+                self._touchdown()
+            return
+        self.mission_out.append((M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, seq))
+        self._set_current(seq + 1)
+        self._run_mission()
 
     def _rtl_alt(self) -> float:
         rtl = self.setting("rtl_alt_m", 15.0)
@@ -949,8 +1080,9 @@ class EmulatedVehicle:
         self.advance_to(self._sim())
         handler = _COMMANDS.get(command)
         if handler is None or (
-            command == M.MAV_CMD_BATTERY_RESET and self.profile.name != "ardupilot"
-        ):
+            command in (M.MAV_CMD_BATTERY_RESET, M.MAV_CMD_DO_SET_MISSION_CURRENT)
+            and self.profile.name != "ardupilot"
+        ):  # PX4 SITL answers both UNSUPPORTED
             return UNSUPPORTED, []
         result, replies = handler(self, p, frame, xy)
         self.advance_to(self._sim())
@@ -1123,6 +1255,19 @@ class EmulatedVehicle:
             return ACCEPTED, []
         return self._enter_mode(self.profile.land_mode), []
 
+    def _cmd_mission_start(self, p, frame, xy):  # type: ignore[no-untyped-def]
+        if not self._mission_flyable():
+            self._say("Mission rejected: no mission")
+            return DENIED, []
+        first = int(p[0]) if math.isfinite(p[0]) and p[0] > 0 else None
+        if first is not None and not self.set_mission_current(first):
+            return DENIED, []
+        return self._enter_mode(self.profile.mission_mode), []
+
+    def _cmd_set_mission_current(self, p, frame, xy):  # type: ignore[no-untyped-def]
+        seq = int(p[0]) if math.isfinite(p[0]) else -1
+        return (ACCEPTED if self.set_mission_current(seq) else DENIED), []
+
     def _cmd_gripper(self, p, frame, xy):  # type: ignore[no-untyped-def]
         if int(p[1]) == M.GRIPPER_ACTION_RELEASE:
             self.set_param("SIM_PAYLOAD_KG", 0.0)
@@ -1288,6 +1433,8 @@ class EmulatedVehicle:
             )
         if msg_id == M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
             return self.soc_message()
+        if msg_id == M.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return m.mission_current_encode(self.mission_current, len(self.mission))
         if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
             lat, lon = self.latlon()
             fixed = self._t - self._t0 >= self.profile.gps_fix_s or self.boot_s == 0
@@ -1386,4 +1533,6 @@ _COMMANDS = {
     M.MAV_CMD_REQUEST_MESSAGE: EmulatedVehicle._cmd_request_message,
     M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: EmulatedVehicle._cmd_capabilities,
     M.MAV_CMD_SET_MESSAGE_INTERVAL: EmulatedVehicle._cmd_message_interval,
+    M.MAV_CMD_MISSION_START: EmulatedVehicle._cmd_mission_start,
+    M.MAV_CMD_DO_SET_MISSION_CURRENT: EmulatedVehicle._cmd_set_mission_current,
 }

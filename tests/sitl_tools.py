@@ -14,7 +14,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")  # for pymavlink.mavutil in these tests only
 
+from fleet_controller.core.vehicle import LandedState, Waypoint
 from fleet_controller.sitl import SitlConfig, SitlFleet, find_binary, port_free, ports_of
+from fleet_controller.testing import distance_m, offset_m
+from fleet_controller.transports.mavlink import LinkConfig, MavlinkVehicle
 
 ACCEPTED, TEMP, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 NAN = float("nan")
@@ -201,3 +204,66 @@ class Gcs:
                 return self.t
             self.idle(0.5)
         raise AssertionError(f"the copter never accepted arming; it said {self.texts[-8:]}")
+
+
+async def fly_mission(url: str, speedup: float) -> dict[str, object]:
+    """The delivery as a mission: upload (customer, home, land), take off, start, turn
+    home half way (an abort) with DO_SET_MISSION_CURRENT, and let it land by itself."""
+    seen: dict[str, object] = {}
+    async with MavlinkVehicle.from_url(url, link_config=LinkConfig(speedup=speedup)) as v:
+        await v.wait_ready(120)
+        h = v.home
+        far = offset_m(h[0], h[1], 160.0, 0.0)
+        await v.upload_mission(
+            [Waypoint(*far, 12.0), Waypoint(h[0], h[1], 3.0), Waypoint(h[0], h[1], 0.0, land=True)]
+        )
+        seen["index_after_upload"] = await v.refresh_mission_index()
+        await v.arm()
+        await v.takeoff(12.0)
+        async with asyncio.timeout(120):
+            while v.position is None or v.position.relative_alt_m < 11.0:
+                await asyncio.sleep(0.2)
+        await v.start_mission()
+        async with asyncio.timeout(120):
+            while distance_m(v.position.lat_deg, v.position.lon_deg, h[0], h[1]) < 80.0:
+                await asyncio.sleep(0.1)
+        seen["mode_out"] = v.status.mode
+        seen["index_out"] = v.mission_index
+        await v.set_mission_index(1)  # an abort: home now
+        farthest, legs = 0.0, []
+        async with asyncio.timeout(240):
+            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
+                p = v.position
+                farthest = max(farthest, distance_m(p.lat_deg, p.lon_deg, h[0], h[1]))
+                if v.mission_index not in legs:
+                    legs.append(v.mission_index)
+                await asyncio.sleep(0.1)
+        seen["legs_home"] = legs
+        p = v.position
+        seen["farthest_m"] = farthest
+        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
+        seen["mode_after"] = v.status.mode
+        seen["index_after"] = await v.refresh_mission_index()
+    return seen
+
+
+#: What each real autopilot was seen to say of its mission in :func:`fly_mission` (SITL,
+#: this machine); the emulator's personality must say the same.
+MISSION_FACTS: dict[str, dict[str, object]] = {
+    # PX4 sends MISSION_CURRENT at every change and stays on its last item after landing
+    "px4": {"index_after_upload": 0, "mode_out": "AUTO.MISSION", "index_out": 0,
+            "mode_after": "AUTO.MISSION", "index_after": 2},
+    # ArduPilot: item 0 is home until AUTO starts, MISSION_CURRENT only on request (the
+    # legs come from MISSION_ITEM_REACHED), back to its first item at disarming
+    "ardupilot": {"index_after_upload": None, "mode_out": "AUTO", "index_out": None,
+                  "mode_after": "AUTO", "index_after": 0},
+}  # fmt: skip
+
+
+def check_mission(autopilot: str, seen: dict[str, object]) -> None:
+    """:func:`fly_mission` went as on the real autopilot."""
+    assert float(seen["farthest_m"]) < 120.0, seen  # type: ignore[arg-type]  # turned
+    assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]
+    assert seen["legs_home"][-1] == 2, seen  # type: ignore[index]  # told it was landing
+    for key, want in MISSION_FACTS[autopilot].items():
+        assert seen[key] == want, (key, seen)

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from sitl_tools import check_mission, fly_mission
 
 from fleet_controller.core.errors import CommandRejected
 from fleet_controller.testing import distance_m, offset_m
@@ -95,3 +96,33 @@ async def test_arducopter_accepts_every_command(tmp_path: Path) -> None:
     with _started(cmd, tmp_path, dict(os.environ)):
         time.sleep(1.0)
         await _fly(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0, px4=False)
+
+
+@pytest.mark.asyncio
+async def test_px4_sih_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
+    binary = os.environ.get("PX4_SITL")
+    if not binary:
+        pytest.skip("PX4_SITL is not set")
+    n = 8
+    env = {**os.environ, "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim",
+           "PX4_SIM_SPEED_FACTOR": "5", "PX4_PARAM_SIM_BAT_ENABLE": "1"}  # fmt: skip
+    with _started([binary, "-d", "-i", str(n)], tmp_path, env):
+        seen = await fly_mission(f"udpin:127.0.0.1:{14540 + n}", 5.0)
+    print(seen)
+    check_mission("px4", seen)
+
+
+@pytest.mark.asyncio
+async def test_arducopter_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
+    binary = os.environ.get("ARDUCOPTER")
+    if not binary:
+        pytest.skip("ARDUCOPTER is not set")
+    i = 8
+    parm = Path(binary).parents[3] / "Tools/autotest/default_params/copter.parm"
+    cmd = [binary, "--model", "quad", "--speedup", "10", "--defaults", str(parm), "-I", str(i),
+           "--sysid", str(i + 1), "-w", "--serial0", "tcp:0"]  # fmt: skip
+    with _started(cmd, tmp_path, dict(os.environ)):
+        time.sleep(1.0)
+        seen = await fly_mission(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0)
+    print(seen)
+    check_mission("ardupilot", seen)

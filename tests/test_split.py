@@ -543,6 +543,8 @@ async def test_agents_killed_in_flight_and_restarted_lose_nothing(
     assert len(kills) >= 2, kills
     assert not any(st.lost for st in states), (kills, states)
     m = fc_result(procs, "fc")
+    print(f"{len(kills)} kills: {kills}; FC: {m['orders']} orders, {m['delivered']} delivered, "
+          f"{m['aborted']} aborted, {m['lost']} lost, {m['pending']} pending")  # fmt: skip
     assert m["lost"] == 0, (kills, m)
     assert m["orders"] == m["delivered"] + m["pending"]
     check_store(store, hours * 3600)

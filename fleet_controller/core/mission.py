@@ -31,6 +31,7 @@ from fleet_controller.core.vehicle import LandedState, PositionSample, VehicleSt
 
 __all__ = [
     "FLIGHT_MODES",
+    "MISSION_MODES",
     "MissionEvent",
     "MissionLimits",
     "Phase",
@@ -64,6 +65,11 @@ FLIGHT_MODES: dict[str, dict[Phase, frozenset[str]]] = {
         Phase.LANDING: frozenset({"AUTO.LOITER", "AUTO.LAND", "AUTO.RTL"}),
     },
 }
+
+
+#: The mode a delivery flown as a mission (upload, then the autopilot flies on its own) is in
+#: from the way out to the landing.
+MISSION_MODES: dict[str, str] = {"ardupilot": "AUTO", "px4": "AUTO.MISSION"}
 
 
 def coming_down(autopilot: str, mode: str) -> bool:
@@ -160,6 +166,9 @@ class PhaseWatcher:
     check_modes : bool, default True
         False: any mode is accepted (the vehicle was already taken over, or the agent
         itself asked for RTL).
+    mission : bool, default False
+        The flight is an uploaded mission: after the take-off the vehicle is in the
+        autopilot's mission mode (:data:`MISSION_MODES`), not a guided one.
     """
 
     def __init__(
@@ -173,6 +182,7 @@ class PhaseWatcher:
         target: tuple[float, float] | None = None,
         limits: MissionLimits | None = None,
         check_modes: bool = True,
+        mission: bool = False,
     ) -> None:
         self.phase = phase
         self.limits = lim = limits if limits is not None else MissionLimits()
@@ -180,6 +190,9 @@ class PhaseWatcher:
         self.target = target
         modes = FLIGHT_MODES.get(autopilot) if check_modes else None
         self.modes: frozenset[str] | None = None if modes is None else modes[phase]
+        if modes is not None and mission and phase is not Phase.TAKEOFF:
+            own = modes[Phase.LANDING] - modes[Phase.RETURN] if phase is Phase.LANDING else set()
+            self.modes = frozenset({MISSION_MODES[autopilot], *own})
         self._mode_seen = False
         self._armed_seen = False
         self._airborne_seen = False

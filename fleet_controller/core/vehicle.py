@@ -16,7 +16,8 @@ emulator), so an agent can predict when a threshold will be crossed between samp
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Mapping
+import math
+from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
@@ -29,9 +30,11 @@ FLIGHT_RATES_HZ: tuple[float, float] = (50.0, 20.0)
 __all__ = [
     "BatterySample",
     "LandedState",
+    "MissionVehicle",
     "PositionSample",
     "Vehicle",
     "VehicleStatus",
+    "Waypoint",
 ]
 
 
@@ -80,6 +83,28 @@ class VehicleStatus:
     #: MAV_STATE_CRITICAL: a failsafe is active (ArduPilot: a battery failsafe, until the
     #: battery is reset); the vehicle still navigates
     failsafe: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Waypoint:
+    """One leg of a mission the autopilot flies on its own: to ``(lat, lon)`` at
+    ``relative_alt_m`` above home, then on to the next (``land``: and land there)."""
+
+    lat_deg: float
+    lon_deg: float
+    relative_alt_m: float
+    land: bool = False
+
+    def __post_init__(self) -> None:
+        if not (
+            math.isfinite(self.lat_deg)
+            and -90.0 <= self.lat_deg <= 90.0
+            and math.isfinite(self.lon_deg)
+            and -180.0 <= self.lon_deg <= 180.0
+        ):
+            raise ValueError(f"bad waypoint position {(self.lat_deg, self.lon_deg)!r}")
+        if not (math.isfinite(self.relative_alt_m) and self.relative_alt_m >= 0):
+            raise ValueError(f"relative_alt_m must be finite and >= 0, got {self.relative_alt_m!r}")
 
 
 class Vehicle(Protocol):
@@ -161,4 +186,31 @@ class Vehicle(Protocol):
 
     async def set_telemetry_rate(self, kind: str, rate_hz: float) -> None:
         """Ask for ``kind`` ("battery" or "position") at ``rate_hz`` (wall clock)."""
+        ...  # pragma: no cover - protocol
+
+
+class MissionVehicle(Vehicle, Protocol):
+    """A vehicle that flies a mission by itself (MAVLink mission protocol): the agent
+    uploads the legs of a delivery, starts it, and may send it on to a later leg (an
+    abort); a vehicle left alone (its agent restarting) flies on and lands at the end."""
+
+    @property
+    def mission_index(self) -> int | None:
+        """The leg being flown (0-based, as uploaded; MISSION_CURRENT), None if unknown."""
+        ...  # pragma: no cover - protocol
+
+    async def upload_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """Replace the vehicle's mission (it starts at leg 0)."""
+        ...  # pragma: no cover - protocol
+
+    async def start_mission(self) -> None:
+        """Fly the uploaded mission from its current leg (ArduPilot AUTO, PX4 AUTO.MISSION)."""
+        ...  # pragma: no cover - protocol
+
+    async def set_mission_index(self, index: int) -> None:
+        """Go on with leg ``index`` now."""
+        ...  # pragma: no cover - protocol
+
+    async def refresh_mission_index(self) -> int | None:
+        """Ask the vehicle which leg it flies (MISSION_CURRENT); None if it does not say."""
         ...  # pragma: no cover - protocol

@@ -28,6 +28,7 @@ from fleet_controller.core.messages import (
     UavStatus,
 )
 from fleet_controller.core.mission import (
+    MISSION_MODES,
     MissionEvent,
     MissionLimits,
     Phase,
@@ -35,7 +36,7 @@ from fleet_controller.core.mission import (
     coming_down,
 )
 from fleet_controller.core.policy import LinearSvmPolicy
-from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, LandedState, Vehicle
+from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, LandedState, Vehicle, Waypoint
 from fleet_controller.runtime.clock import Clock
 from fleet_controller.transports.bus import Bus
 
@@ -48,6 +49,10 @@ MAX_RESERVE_PERCENT = 2.0
 
 
 JOURNAL_VERSION = 1
+
+#: The legs of a delivery flown as a mission: out to the customer, home (descending to the
+#: approach height), and down.
+LEG_OUT, LEG_HOME, LEG_LAND = 0, 1, 2
 
 
 def _reported_as(outcome: str) -> str:
@@ -141,6 +146,12 @@ class AgentService:
         Deadlines and progress rules of each flight phase (:mod:`fleet_controller.core.mission`).
     status_lag_wall_s : float, default 3
         Wall seconds the vehicle's status may lag (added to every phase's windows).
+    fly_missions : bool, default True
+        After the take-off, fly the delivery as an uploaded mission (customer, home,
+        land) that the autopilot flies on its own, so that a vehicle whose agent is
+        restarting neither hovers nor stays out: the agent watches, and sends it home
+        early for an abort. Only for vehicles that can (``upload_mission``); otherwise,
+        or with False, every leg is a guided goto from the agent.
     """
 
     def __init__(
@@ -164,6 +175,7 @@ class AgentService:
         on_change: Callable[[AgentService], None] | None = None,
         mission_limits: MissionLimits | None = None,
         status_lag_wall_s: float = 3.0,
+        fly_missions: bool = True,
     ) -> None:
         self.agent = agent
         self.vehicle = vehicle
@@ -195,6 +207,7 @@ class AgentService:
         self.on_change = on_change
         self.mission_limits = mission_limits if mission_limits is not None else MissionLimits()
         self.status_lag_wall_s = status_lag_wall_s
+        self.fly_missions = fly_missions and callable(getattr(vehicle, "upload_mission", None))
         #: missions that failed, by ``phase:reason`` (see :class:`MissionEvent`)
         self.mission_failures: collections.Counter[str] = collections.Counter()
         self.uav_id = agent.uav_id
@@ -539,6 +552,7 @@ class AgentService:
             autopilot=getattr(v, "autopilot", ""),
             position=v.position,
             limits=lim,
+            mission=self.fly_missions,
             **kwargs,
         )
 
@@ -601,7 +615,17 @@ class AgentService:
             await self._report(order_id, "delivered", t)
         else:
             agent.aborted(t)
-            await self._report(order_id, "aborted", t)
+            await self._report(order_id, "aborted", t)  # on record before the turn
+            if self.fly_missions:
+                try:
+                    await self.vehicle.set_mission_index(LEG_HOME)  # type: ignore[attr-defined]
+                except LinkError as exc:
+                    log.warning("UAV %d: turning home failed (%s); RTL", self.uav_id, exc)
+                    await self._rtl()
+                    self._save_policy()
+                    self._changed()
+                    await self._landing(check_modes=False)
+                    return
         self._save_policy()
         self._changed()
         await self._return_home()
@@ -694,6 +718,9 @@ class AgentService:
                 await self._report(a.order_id, _reported_as(a.outcome), now)
             await self._landing(check_modes=False)
             return
+        if self.fly_missions:
+            await self._resume_mission(a, j)
+            return
         if a.outcome is not None:  # on the way home
             if not self._reported:
                 await self._report(a.order_id, _reported_as(a.outcome), now)
@@ -704,20 +731,64 @@ class AgentService:
             else:
                 await self._return_home()
             return
-        if j["phase"] in (None, Phase.TAKEOFF.value):  # it may still be climbing
-            ev = await self._watch(self._watcher(Phase.TAKEOFF, target_alt_m=self.cruise_alt_m))
-            if ev.kind == "lost":
-                self._failure(ev)
-                await self._lost(ev.time_s, ev.code)
-                return
-            if ev.kind == "failed":
-                self._failure(ev)
-                agent.failed(self.clock.now())
-                await self._report(a.order_id, "aborted", self.clock.now(), ev.code)
-                await self._recover(ev)
-                return
+        if j["phase"] in (None, Phase.TAKEOFF.value) and not await self._resume_climb(a):
+            return
         await v.goto(self._target[0], self._target[1], self.cruise_alt_m)
         await self._deliver(a.order_id)
+
+    async def _resume_climb(self, a: Attempt) -> bool:
+        """Resumed during the take-off: watch the climb end; False if it failed (handled)."""
+        ev = await self._watch(self._watcher(Phase.TAKEOFF, target_alt_m=self.cruise_alt_m))
+        if ev.kind == "lost":
+            self._failure(ev)
+            await self._lost(ev.time_s, ev.code)
+            return False
+        if ev.kind == "failed":
+            self._failure(ev)
+            self.agent.failed(self.clock.now())
+            await self._report(a.order_id, "aborted", self.clock.now(), ev.code)
+            await self._recover(ev)
+            return False
+        return True
+
+    async def _resume_mission(self, a: Attempt, j: dict[str, Any]) -> None:
+        """Resumed in the air, flying missions. A vehicle in its mission mode flew on
+        alone: past the customer with no outcome on record, it delivered (an abort is on
+        record before the turn home); an outcome on record with the vehicle still on its
+        way out means the turn was not sent. A vehicle not in its mission mode (killed
+        between the take-off and the start) gets the mission again, from its leg."""
+        agent, v = self.agent, self.vehicle
+        mv: Any = v
+        now = self.clock.now()
+        in_mission = v.status.mode == MISSION_MODES.get(getattr(v, "autopilot", ""))
+        leg = await mv.refresh_mission_index() if in_mission else None
+        log.warning("UAV %d: resuming in %s, leg %s", self.uav_id, v.status.mode, leg)
+        if a.outcome is None:
+            if in_mission and leg is not None and leg > LEG_OUT:  # delivered while away
+                with contextlib.suppress(LinkError):
+                    await v.release_payload()
+                agent.delivered(now)
+                await self._report(a.order_id, "delivered", now)
+                self._save_policy()
+                self._changed()
+                await self._return_home()
+                return
+            if not in_mission:
+                if j["phase"] in (None, Phase.TAKEOFF.value) and not await self._resume_climb(a):
+                    return
+                await self._fly_mission(LEG_OUT)
+            await self._deliver(a.order_id)
+            return
+        if not self._reported:
+            await self._report(a.order_id, _reported_as(a.outcome), now)
+        if not in_mission:
+            await self._fly_mission(LEG_HOME)
+        elif leg is None or leg <= LEG_OUT:
+            await mv.set_mission_index(LEG_HOME)
+        if j["phase"] == Phase.LANDING.value:
+            await self._landing(check_modes=True)
+        else:
+            await self._return_home()
 
     async def _flight_rates(self) -> None:
         """Telemetry at the rates a flight needs (best effort)."""
@@ -742,6 +813,12 @@ class AgentService:
         v = self.vehicle
         await self._flight_rates()
         await v.load_payload(award.mass_kg)
+        lat, lon = destination(
+            v.home, award.bearing_deg, max(award.distance_m - self.delivery_radius_m, 0.0)
+        )
+        self._target = (lat, lon)
+        if self.fly_missions:  # before arming: a vehicle that refuses it stays on the ground
+            await v.upload_mission(self._legs())  # type: ignore[attr-defined]
         await v.arm()
         b = v.battery
         try:
@@ -756,14 +833,37 @@ class AgentService:
         # (take-off time, last ground reading) anchors the discharge line, so one sample in
         # the air is enough to predict the abort.
         self._anchor = None if b is None else (self.clock.now(), b.soc_percent)
-        lat, lon = destination(
-            v.home, award.bearing_deg, max(award.distance_m - self.delivery_radius_m, 0.0)
-        )
-        self._target = (lat, lon)
         ev = await self._watch(self._watcher(Phase.TAKEOFF, target_alt_m=self.cruise_alt_m))
         if ev.kind == "done":
-            await v.goto(lat, lon, self.cruise_alt_m)
+            await self._head_out()
         return ev
+
+    def _legs(self) -> list[Waypoint]:
+        """The delivery as a mission: :data:`LEG_OUT`, :data:`LEG_HOME`, :data:`LEG_LAND`."""
+        home = self.vehicle.home
+        low = min(self.approach_alt_m, self.cruise_alt_m)
+        return [
+            Waypoint(self._target[0], self._target[1], self.cruise_alt_m),
+            Waypoint(home[0], home[1], low),
+            Waypoint(home[0], home[1], 0.0, land=True),
+        ]
+
+    async def _head_out(self) -> None:
+        """At the cruise altitude over the FC: on to the customer."""
+        if self.fly_missions:
+            await self.vehicle.start_mission()  # type: ignore[attr-defined]
+        else:
+            await self.vehicle.goto(self._target[0], self._target[1], self.cruise_alt_m)
+
+    async def _fly_mission(self, leg: int) -> None:
+        """(Re)upload the delivery's mission and fly it from ``leg`` (a resumed flight the
+        vehicle is not flying as a mission: the upload before take-off may not have been
+        this one's)."""
+        v: Any = self.vehicle
+        await v.upload_mission(self._legs())
+        if leg > LEG_OUT:
+            await v.set_mission_index(leg)
+        await v.start_mission()
 
     def landing_reserve_s(self) -> float:
         """Flight time kept in reserve for landing when the abort threshold is set.
@@ -835,6 +935,15 @@ class AgentService:
             trend.add(t_anchor - self._last_offset, soc_anchor)
         while True:
             now = self.clock.now()
+            if self.fly_missions:  # the autopilot says it is past this leg
+                leg = getattr(v, "mission_index", None)
+                done_leg = LEG_OUT if phase is Phase.OUTBOUND else LEG_HOME
+                landing = phase is Phase.RETURN and v.status.landed in (
+                    LandedState.LANDING,
+                    LandedState.ON_GROUND,
+                )
+                if (leg is not None and leg > done_leg) or landing:
+                    return "arrived", now, None
             ev = watcher.observe(now, v.status, v.position)
             if ev is not None:
                 return ev.kind, ev.time_s, ev
@@ -905,7 +1014,8 @@ class AgentService:
         v = self.vehicle
         home = v.home
         try:  # descend on the way (as the climb overlaps the way out), then land from low
-            await v.goto(home[0], home[1], min(self.approach_alt_m, self.cruise_alt_m))
+            if not self.fly_missions:  # a mission flies this leg and lands by itself
+                await v.goto(home[0], home[1], min(self.approach_alt_m, self.cruise_alt_m))
             outcome, t, ev = await self._fly_to(home[0], home[1], None, Phase.RETURN)
             if outcome == "lost":
                 assert ev is not None
@@ -919,7 +1029,8 @@ class AgentService:
                 return
             self.phase = Phase.LANDING  # on record before the command (a kill in between)
             self._write_journal()
-            await v.land()
+            if not self.fly_missions:
+                await v.land()
         except LinkError as exc:
             log.warning("UAV %d: going home failed (%s); RTL", self.uav_id, exc)
             await self._rtl()

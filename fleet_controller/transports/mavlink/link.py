@@ -42,7 +42,7 @@ import socket
 import struct
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any, ClassVar
 
@@ -59,6 +59,7 @@ from fleet_controller.core.vehicle import (
     LandedState,
     PositionSample,
     VehicleStatus,
+    Waypoint,
 )
 from fleet_controller.transports.mavlink.duplicates import DuplicateWatch
 from fleet_controller.transports.mavlink.profiles import (
@@ -116,6 +117,9 @@ CMD_DO_GRIPPER = M.MAV_CMD_DO_GRIPPER
 CMD_COMPONENT_ARM_DISARM = M.MAV_CMD_COMPONENT_ARM_DISARM
 CMD_SET_MESSAGE_INTERVAL = M.MAV_CMD_SET_MESSAGE_INTERVAL
 CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
+CMD_DO_SET_MISSION_CURRENT = M.MAV_CMD_DO_SET_MISSION_CURRENT
+MSG_MISSION_CURRENT = M.MAVLINK_MSG_ID_MISSION_CURRENT
+MAV_MISSION_ACCEPTED = M.MAV_MISSION_ACCEPTED
 #: command id -> name without ``MAV_CMD_`` (in errors and logs)
 COMMAND_NAMES = {
     c: M.enums["MAV_CMD"][c].name.removeprefix("MAV_CMD_")
@@ -129,6 +133,7 @@ COMMAND_NAMES = {
         CMD_COMPONENT_ARM_DISARM,
         CMD_SET_MESSAGE_INTERVAL,
         CMD_REQUEST_MESSAGE,
+        CMD_DO_SET_MISSION_CURRENT,
     )
 }
 
@@ -978,6 +983,11 @@ class MavlinkVehicle(TelemetryState):
         self._pending: dict[int, asyncio.Queue[int]] = {}
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
+        self._mission_seq: int | None = None  # MISSION_CURRENT.seq
+        self._mission_seen = 0  # MISSION_CURRENT messages heard
+        self._mission_count = 0  # items in the mission we uploaded
+        self._mission_replies: asyncio.Queue[tuple[str, int]] | None = None
+        self._mission_lock = asyncio.Lock()
         self._loops = BackgroundTasks()
         self._entered = False
         self._closed = False
@@ -1161,6 +1171,34 @@ class MavlinkVehicle(TelemetryState):
         queue = self._pending.get(msg.command)
         if queue is not None:  # else a duplicate or late ACK: harmless
             queue.put_nowait(int(msg.result))
+
+    def _for_us(self, msg: Any) -> bool:
+        me = self.link.config
+        return getattr(msg, "target_system", 0) in (0, me.source_system) and getattr(
+            msg, "target_component", 0
+        ) in (0, me.source_component)
+
+    def _on_mission_request(self, msg: Any) -> None:
+        q = self._mission_replies
+        if q is not None and self._for_us(msg) and getattr(msg, "mission_type", 0) == 0:
+            q.put_nowait(("request", int(msg.seq)))
+
+    def _on_mission_ack(self, msg: Any) -> None:
+        q = self._mission_replies
+        if q is not None and self._for_us(msg) and getattr(msg, "mission_type", 0) == 0:
+            q.put_nowait(("ack", int(msg.type)))
+
+    def _on_mission_current(self, msg: Any) -> None:
+        self._mission_seq = int(msg.seq)
+        self._mission_seen += 1
+
+    def _on_mission_reached(self, msg: Any) -> None:
+        # ArduPilot sends MISSION_CURRENT only in its streams, but says every item reached:
+        # the vehicle is on the next one
+        seq = int(msg.seq)
+        last = self._mission_count - 1  # the landing is the end: nothing after it
+        if (self._mission_seq is None or seq >= self._mission_seq) and seq < last:
+            self._mission_seq = seq + 1
 
     def _on_position(self, msg: Any) -> None:
         if not (abs(msg.lat) <= 900_000_000 and abs(msg.lon) <= 1_800_000_000):
@@ -1688,6 +1726,147 @@ class MavlinkVehicle(TelemetryState):
                 f"sysid {self.sysid}: {_PAYLOAD_PARAM} stayed {echoed} (asked {mass_kg})", None, 4
             )
 
+    # ------------------------------------------------------------------ missions
+
+    @property
+    def mission_index(self) -> int | None:
+        """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
+        was heard since the last upload (or the vehicle flies its home item)."""
+        if self._mission_seq is None or self._profile is None:
+            return None
+        index = self._mission_seq - self._profile.mission_offset
+        return index if index >= 0 else None
+
+    def _mission_items(self, waypoints: Sequence[Waypoint]) -> list[Any]:
+        """MISSION_ITEM_INT messages for ``waypoints`` (ArduPilot: home first)."""
+        prof = self.profile
+        yaw = prof.unset_param  # PX4: NaN keeps its heading; ArduPilot: 0
+        items: list[Any] = []
+        if prof.mission_home_item:
+            h = self.home
+            xyz = (round(h[0] * 1e7), round(h[1] * 1e7), h[2])
+            items.append(self._item(0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 0.0, xyz))
+        for w in waypoints:
+            cmd = M.MAV_CMD_NAV_LAND if w.land else M.MAV_CMD_NAV_WAYPOINT
+            z = 0.0 if w.land else w.relative_alt_m
+            xyz = (round(w.lat_deg * 1e7), round(w.lon_deg * 1e7), z)
+            frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+            items.append(self._item(len(items), frame, cmd, yaw, xyz))
+        return items
+
+    def _item(
+        self, seq: int, frame: int, command: int, yaw: float, xyz: tuple[int, int, float]
+    ) -> Any:
+        x, y, z = xyz
+        return self.link.mav.mission_item_int_encode(
+            self.sysid, self.compid, seq, frame, command, 0, 1, 0.0, 0.0, 0.0, yaw, x, y, z
+        )
+
+    async def upload_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """Upload ``waypoints`` as the vehicle's mission (MISSION_COUNT, an item per
+        MISSION_REQUEST_INT, MISSION_ACK), resending what went unanswered. A refusal raises
+        CommandRejected naming the MAV_MISSION_RESULT; silence raises LinkTimeout."""
+        self._ensure_open()
+        if not waypoints:
+            raise ValueError("a mission needs at least one waypoint")
+        items = self._mission_items(waypoints)
+        assert self.sysid is not None
+        per_try, tries = self._pacing(self._airborne())
+        loop = asyncio.get_running_loop()
+        async with self._mission_lock:
+            self._mission_replies = queue = asyncio.Queue()
+            try:
+                last = self.link.mav.mission_count_encode(self.sysid, self.compid, len(items))
+                self.link.send(last, self.sysid)
+                misses = 0
+                while True:
+                    got = await _get_until(queue, loop.time() + per_try, loop)  # type: ignore[arg-type]
+                    if got is None:
+                        misses += 1
+                        if misses >= tries or self._closed:
+                            raise LinkTimeout(
+                                f"sysid {self.sysid}: mission upload unanswered after {tries} tries"
+                            )
+                        self.link.send(last, self.sysid)
+                        continue
+                    kind, value = got  # type: ignore[misc]
+                    if kind == "ack":
+                        if value == MAV_MISSION_ACCEPTED:
+                            self._mission_seq = None  # the next MISSION_CURRENT says
+                            self._mission_count = len(items)
+                            return
+                        name = M.enums["MAV_MISSION_RESULT"].get(value)
+                        raise command_rejected(
+                            f"sysid {self.sysid}: mission upload refused "
+                            f"({name.name if name else value})",
+                            None,
+                            value,
+                        )
+                    if not 0 <= value < len(items):
+                        raise command_rejected(
+                            f"sysid {self.sysid}: mission upload asked for item {value} of "
+                            f"{len(items)}",
+                            None,
+                            M.MAV_RESULT_FAILED,
+                        )
+                    last = items[value]
+                    self.link.send(last, self.sysid)
+                    misses = 0
+            finally:
+                self._mission_replies = None
+
+    async def start_mission(self) -> None:
+        """Fly the mission from its current leg: DO_SET_MODE to the mission mode."""
+        await self.set_mode(self.profile.mission_mode)
+
+    async def set_mission_index(self, index: int) -> None:
+        """Go on with leg ``index`` at once: DO_SET_MISSION_CURRENT (ArduPilot), or, where
+        that command is UNSUPPORTED (PX4 SITL), the MISSION_SET_CURRENT message until a
+        MISSION_CURRENT shows it."""
+        if index < 0:
+            raise ValueError(f"index must be >= 0, got {index!r}")
+        seq = index + self.profile.mission_offset
+        try:
+            await self._command(CMD_DO_SET_MISSION_CURRENT, float(seq))
+        except CommandRejected as exc:
+            if exc.result != M.MAV_RESULT_UNSUPPORTED:  # type: ignore[attr-defined]
+                raise
+            await self._set_current_message(seq)
+        self._mission_seq = seq
+
+    async def _set_current_message(self, seq: int) -> None:
+        assert self.sysid is not None
+        per_try, tries = self._pacing(self._airborne())
+        loop = asyncio.get_running_loop()
+        for _ in range(tries):
+            seen = self._mission_seen
+            msg = self.link.mav.mission_set_current_encode(self.sysid, self.compid, seq)
+            self.link.send(msg, self.sysid)
+            until = loop.time() + per_try
+            while loop.time() < until and not self._closed:
+                if self._mission_seen != seen and self._mission_seq == seq:
+                    return
+                self._updated.clear()
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(max(until - loop.time(), 0.0)):
+                        await self._updated.wait()
+        raise LinkTimeout(f"sysid {self.sysid}: MISSION_SET_CURRENT {seq} not confirmed")
+
+    async def refresh_mission_index(self) -> int | None:
+        """REQUEST_MESSAGE MISSION_CURRENT and wait for it (a command's deadline)."""
+        seen = self._mission_seen
+        with contextlib.suppress(CommandRejected, LinkTimeout):
+            await self._command(CMD_REQUEST_MESSAGE, float(MSG_MISSION_CURRENT))
+        per_try, tries = self._pacing(self._airborne())
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + per_try * tries
+        while self._mission_seen == seen and loop.time() < deadline and not self._closed:
+            self._updated.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(max(deadline - loop.time(), 0.0)):
+                    await self._updated.wait()
+        return self.mission_index if self._mission_seen != seen else None
+
     async def set_telemetry_rate(self, kind: str, rate_hz: float) -> None:
         """SET_MESSAGE_INTERVAL for ``kind`` (``battery``, ``position``, ``status``,
         ``system_time``) at ``rate_hz`` wall clock (0 stops the stream)."""
@@ -1711,6 +1890,11 @@ _HANDLERS: dict[int, Callable[[MavlinkVehicle, Any], None]] = {
     MSG_SYSTEM_TIME: MavlinkVehicle._on_system_time,
     MSG_EXTENDED_SYS_STATE: MavlinkVehicle._on_extended_sys_state,
     MSG_HOME_POSITION: MavlinkVehicle._on_home,
+    M.MAVLINK_MSG_ID_MISSION_REQUEST_INT: MavlinkVehicle._on_mission_request,
+    M.MAVLINK_MSG_ID_MISSION_REQUEST: MavlinkVehicle._on_mission_request,
+    M.MAVLINK_MSG_ID_MISSION_ACK: MavlinkVehicle._on_mission_ack,
+    MSG_MISSION_CURRENT: MavlinkVehicle._on_mission_current,
+    M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED: MavlinkVehicle._on_mission_reached,
     24: MavlinkVehicle._on_gps,
     193: MavlinkVehicle._on_ekf,
     22: MavlinkVehicle._on_param,

@@ -66,6 +66,10 @@ class AutopilotProfile:
     reposition_frame : int
         COMMAND_INT frame of DO_REPOSITION (its z follows the frame: AMSL for 0 and 5,
         above home for 6).
+    mission_mode : str
+        The mode that flies an uploaded mission (PX4 AUTO.MISSION, ArduPilot AUTO).
+    mission_home_item : bool
+        Item 0 of a mission is home and is never flown (ArduPilot); the legs start at 1.
     mode_after : mapping of int to str
         The mode an ACCEPTED command (MAV_CMD) leaves the vehicle in. The status shows it
         at once: HEARTBEAT comes at 1 Hz wall clock, many sim seconds at a speedup, and a
@@ -80,7 +84,14 @@ class AutopilotProfile:
     unset_param: float
     readiness_streams: tuple[int, ...] = field(default=())
     reposition_frame: int = MAV_FRAME_GLOBAL_INT
+    mission_mode: str = "AUTO.MISSION"
+    mission_home_item: bool = False
     mode_after: Mapping[int, str] = field(default_factory=dict)
+
+    @property
+    def mission_offset(self) -> int:
+        """The sequence number of a mission's first leg."""
+        return 1 if self.mission_home_item else 0
 
     def mode_name(self, custom_mode: int) -> str:
         """Name of ``custom_mode`` (``"custom:<n>"`` when unknown)."""
@@ -173,6 +184,8 @@ ARDUPILOT = AutopilotProfile(
     takeoff_alt_is_amsl=False,
     unset_param=0.0,
     readiness_streams=(MSG_GPS_RAW_INT, MSG_EKF_STATUS_REPORT),
+    mission_mode="AUTO",
+    mission_home_item=True,
     mode_after={MAV_CMD_NAV_LAND: "LAND", MAV_CMD_NAV_RETURN_TO_LAUNCH: "RTL"},
 )
 
