@@ -107,6 +107,7 @@ class AutopilotProfile:
     #: item 0 of a mission is home (ArduPilot: it is overwritten and never flown); the
     #: mission goes back to its first item at disarming (ArduPilot SITL, seen)
     mission_home_item: bool = False
+    #: (PX4 keeps its current item across an upload instead, seen on SITL)
     #: MISSION_CURRENT is sent whenever the item changes (PX4); ArduPilot sends it only in
     #: its streams or on request, and says MISSION_ITEM_REACHED (seen on SITL)
     mission_current_on_change: bool = True

@@ -954,7 +954,10 @@ class EmulatedVehicle:
         """A mission was uploaded: it replaces the last one and is flown from its start."""
         self.advance_to(self._sim())
         self.mission = list(items)
-        self._set_current(0)  # ArduPilot: its home item until the mission mode starts
+        if self.profile.mission_home_item:
+            self._set_current(0)  # ArduPilot: its home item until the mission mode starts
+        else:  # PX4 SITL keeps the item it was on (the end of the last mission)
+            self._set_current(max(0, min(self.mission_current, len(self.mission) - 1)))
         if self.behaviour is Behaviour.MISSION and self.airborne and not self.falling:
             self._run_mission()
 

@@ -253,9 +253,9 @@ MISSION_FACTS: dict[str, dict[str, object]] = {
     # PX4 sends MISSION_CURRENT at every change and stays on its last item after landing
     "px4": {"index_after_upload": 0, "mode_out": "AUTO.MISSION", "index_out": 0,
             "mode_after": "AUTO.MISSION", "index_after": 2},
-    # ArduPilot: item 0 is home until AUTO starts, MISSION_CURRENT only on request (the
-    # legs come from MISSION_ITEM_REACHED), back to its first item at disarming
-    "ardupilot": {"index_after_upload": None, "mode_out": "AUTO", "index_out": None,
+    # ArduPilot: MISSION_CURRENT only on request (the legs come from the upload's
+    # DO_SET_MISSION_CURRENT and MISSION_ITEM_REACHED), back to its first item at disarming
+    "ardupilot": {"index_after_upload": 0, "mode_out": "AUTO", "index_out": 0,
                   "mode_after": "AUTO", "index_after": 0},
 }  # fmt: skip
 

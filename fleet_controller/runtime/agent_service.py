@@ -851,7 +851,10 @@ class AgentService:
     async def _head_out(self) -> None:
         """At the cruise altitude over the FC: on to the customer."""
         if self.fly_missions:
-            await self.vehicle.start_mission()  # type: ignore[attr-defined]
+            v: Any = self.vehicle
+            await v.start_mission()
+            if v.mission_index not in (None, LEG_OUT):  # PX4 may show its last item still
+                await v.set_mission_index(LEG_OUT)
         else:
             await self.vehicle.goto(self._target[0], self._target[1], self.cruise_alt_m)
 
@@ -864,6 +867,8 @@ class AgentService:
         if leg > LEG_OUT:
             await v.set_mission_index(leg)
         await v.start_mission()
+        if v.mission_index not in (None, leg):
+            await v.set_mission_index(leg)
 
     def landing_reserve_s(self) -> float:
         """Flight time kept in reserve for landing when the abort threshold is set.
@@ -933,16 +938,18 @@ class AgentService:
             # made a slope steep enough to abort at once (500x)
             t_anchor, soc_anchor = self._anchor
             trend.add(t_anchor - self._last_offset, soc_anchor)
+        done_leg = LEG_OUT if phase is Phase.OUTBOUND else LEG_HOME
+        on_leg = False  # the vehicle said it flies this leg (an older MISSION_CURRENT may lag)
         while True:
             now = self.clock.now()
             if self.fly_missions:  # the autopilot says it is past this leg
                 leg = getattr(v, "mission_index", None)
-                done_leg = LEG_OUT if phase is Phase.OUTBOUND else LEG_HOME
+                on_leg = on_leg or leg == done_leg
                 landing = phase is Phase.RETURN and v.status.landed in (
                     LandedState.LANDING,
                     LandedState.ON_GROUND,
                 )
-                if (leg is not None and leg > done_leg) or landing:
+                if (on_leg and leg is not None and leg > done_leg) or landing:
                     return "arrived", now, None
             ev = watcher.observe(now, v.status, v.position)
             if ev is not None:

@@ -97,10 +97,10 @@ async def test_upload_survives_repeats_and_refuses_bad_input(
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-async def test_link_flies_a_mission_that_lands_by_itself(autopilot: str) -> None:
+async def test_link_flies_a_mission_that_lands_by_itself(udp_ports, autopilot: str) -> None:
     """Upload, take off, start: the vehicle flies to the customer, home and lands with no
     further command; a jump to the home leg turns it at once (an abort)."""
-    cfg = mav_sim.EmulatorConfig(autopilot=autopilot, speedup=100.0, boot_s=0.0)
+    cfg = mav_sim.EmulatorConfig(autopilot=autopilot, speedup=100.0, boot_s=0.0, port=udp_ports(1))
     async with mav_sim.EmulatedFleet(cfg) as fleet, _vehicle(fleet) as v:
         await v.wait_ready()
         with pytest.raises(CommandRejected):  # no mission yet: the mode is refused
@@ -113,9 +113,7 @@ async def test_link_flies_a_mission_that_lands_by_itself(autopilot: str) -> None
             Waypoint(home[0], home[1], 0.0, land=True),
         ]
         await v.upload_mission(legs)
-        # ArduPilot: its home item until AUTO starts (leg None), as on SITL
-        first = 0 if autopilot == "px4" else None
-        assert await v.refresh_mission_index() == first
+        assert await v.refresh_mission_index() == 0  # the upload made leg 0 current
         await v.arm()
         await v.takeoff(20.0)
         while v.position is None or v.position.relative_alt_m < 19.0:
@@ -138,16 +136,14 @@ async def test_link_flies_a_mission_that_lands_by_itself(autopilot: str) -> None
         assert st.mode == fleet.vehicles[0].profile.mission_mode
         assert math.hypot(st.north_m, st.east_m) < 0.5  # landed at home
         assert farthest < 340.0  # turned at once, far short of the customer
-        # ArduPilot sends no MISSION_CURRENT of its own: the legs come from the jump and
-        # MISSION_ITEM_REACHED, as on SITL
-        assert seen_legs == ([0, 1, 2] if autopilot == "px4" else [1, 2])
+        assert seen_legs == [0, 1, 2]
         reached = [t for _, t in fleet.vehicles[0].history if "Landing" in t or "Hit" in t]
         assert reached
 
 
-async def test_a_mission_finishes_alone_after_its_ground_station_goes(gcs_class) -> None:
+async def test_a_mission_finishes_alone_after_its_ground_station_goes(udp_ports) -> None:
     """The point of flying missions: nobody commands anything after the start."""
-    cfg = mav_sim.EmulatorConfig(autopilot="px4", speedup=200.0, boot_s=0.0)
+    cfg = mav_sim.EmulatorConfig(autopilot="px4", speedup=200.0, boot_s=0.0, port=udp_ports(1))
     async with mav_sim.EmulatedFleet(cfg) as fleet:
         async with MavlinkVehicle.from_url(fleet.endpoints[0].pymavlink_url) as v:
             await v.wait_ready()
@@ -173,12 +169,14 @@ async def test_a_mission_finishes_alone_after_its_ground_station_goes(gcs_class)
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-async def test_the_sitl_mission_script_sees_what_real_autopilots_say(autopilot: str) -> None:
+async def test_the_sitl_mission_script_sees_what_real_autopilots_say(
+    udp_ports, autopilot: str
+) -> None:
     """The script of the SITL mission tests (``tests/test_sitl_vehicles.py``) against the
     personality: the same MISSION_CURRENT, modes and legs as real PX4 and ArduPilot."""
     from sitl_tools import check_mission, fly_mission
 
-    cfg = mav_sim.EmulatorConfig(autopilot=autopilot, speedup=10.0, boot_s=0.0)
+    cfg = mav_sim.EmulatorConfig(autopilot=autopilot, speedup=10.0, boot_s=0.0, port=udp_ports(1))
     async with mav_sim.EmulatedFleet(cfg) as fleet:
         seen = await fly_mission(fleet.endpoints[0].pymavlink_url, 10.0)
     check_mission(autopilot, seen)

@@ -1764,8 +1764,14 @@ class MavlinkVehicle(TelemetryState):
 
     async def upload_mission(self, waypoints: Sequence[Waypoint]) -> None:
         """Upload ``waypoints`` as the vehicle's mission (MISSION_COUNT, an item per
-        MISSION_REQUEST_INT, MISSION_ACK), resending what went unanswered. A refusal raises
+        MISSION_REQUEST_INT, MISSION_ACK), resending what went unanswered, and make its
+        first leg the current item: PX4 SITL keeps the item it ended its last mission on
+        across an upload (it took off and landed at once). A refusal raises
         CommandRejected naming the MAV_MISSION_RESULT; silence raises LinkTimeout."""
+        await self._upload(waypoints)
+        await self.set_mission_index(0)
+
+    async def _upload(self, waypoints: Sequence[Waypoint]) -> None:
         self._ensure_open()
         if not waypoints:
             raise ValueError("a mission needs at least one waypoint")
