@@ -954,10 +954,13 @@ class EmulatedVehicle:
         """A mission was uploaded: it replaces the last one and is flown from its start."""
         self.advance_to(self._sim())
         self.mission = list(items)
-        if self.profile.mission_home_item:
+        running = self.behaviour is Behaviour.MISSION and self.airborne
+        last = max(0, len(self.mission) - 1)
+        if self.profile.mission_home_item and not running:
             self._set_current(0)  # ArduPilot: its home item until the mission mode starts
-        else:  # PX4 SITL keeps the item it was on (the end of the last mission)
-            self._set_current(max(0, min(self.mission_current, len(self.mission) - 1)))
+        else:  # PX4 SITL keeps the item it was on (the end of the last mission); a
+            # mission replaced in flight goes on from the same item of the new one
+            self._set_current(max(self._first_item(), min(self.mission_current, last)))
         if self.behaviour is Behaviour.MISSION and self.airborne and not self.falling:
             self._run_mission()
 

@@ -267,3 +267,41 @@ def check_mission(autopilot: str, seen: dict[str, object]) -> None:
     assert seen["legs_home"][-1] == 2, seen  # type: ignore[index]  # told it was landing
     for key, want in MISSION_FACTS[autopilot].items():
         assert seen[key] == want, (key, seen)
+
+
+async def replan_in_flight(url: str, speedup: float) -> dict[str, object]:
+    """A mission replaced in flight (the agent's turn point): out to 160 m, then at 40 m a
+    new mission whose first leg is 80 m out; the vehicle must turn there by itself."""
+    seen: dict[str, object] = {}
+    async with MavlinkVehicle.from_url(url, link_config=LinkConfig(speedup=speedup)) as v:
+        await v.wait_ready(120)
+        h = v.home
+        home_legs = [Waypoint(h[0], h[1], 3.0), Waypoint(h[0], h[1], 0.0, land=True)]
+        await v.upload_mission([Waypoint(*offset_m(h[0], h[1], 160.0, 0.0), 12.0), *home_legs])
+        await v.arm()
+        await v.takeoff(12.0)
+        async with asyncio.timeout(120):
+            while v.position is None or v.position.relative_alt_m < 11.0:
+                await asyncio.sleep(0.2)
+        await v.start_mission()
+        async with asyncio.timeout(120):
+            while distance_m(v.position.lat_deg, v.position.lon_deg, h[0], h[1]) < 40.0:
+                await asyncio.sleep(0.1)
+        await v.upload_mission([Waypoint(*offset_m(h[0], h[1], 80.0, 0.0), 12.0), *home_legs])
+        seen["mode_replanned"] = v.status.mode
+        farthest = 0.0
+        async with asyncio.timeout(240):
+            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
+                p = v.position
+                farthest = max(farthest, distance_m(p.lat_deg, p.lon_deg, h[0], h[1]))
+                await asyncio.sleep(0.1)
+        p = v.position
+        seen["farthest_m"] = farthest
+        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
+    return seen
+
+
+def check_replan(seen: dict[str, object]) -> None:
+    """:func:`replan_in_flight` turned at the new first leg and landed at home."""
+    assert 70.0 < float(seen["farthest_m"]) < 100.0, seen  # type: ignore[arg-type]
+    assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]

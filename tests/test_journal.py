@@ -50,7 +50,7 @@ def test_a_journal_round_trips_and_goes_when_the_mission_ends(tmp_path: Path) ->
     j = svc.read_journal()
     assert j is not None
     assert (j["order_id"], j["soc_takeoff_percent"], j["phase"]) == (7, 88.0, "outbound")
-    assert j["outcome"] is None and j["reported"] is False
+    assert j["outcome"] is None and j["reported"] is False and j["turn"] is None
     assert not list(tmp_path.glob("*.tmp"))  # written through a temporary file, replaced
     svc._clear_journal()
     assert svc.read_journal() is None
@@ -70,6 +70,8 @@ def test_a_journal_round_trips_and_goes_when_the_mission_ends(tmp_path: Path) ->
         {"phase": "cruise"},
         {"target": [91.0, 0.0]},
         {"target": [1.0]},
+        {"turn": [1.0, 200.0]},
+        {"turn": "here"},
         {"sim_s": None},
     ],
     ids=lambda c: next(iter(c)),

@@ -292,6 +292,9 @@ class LinearTrend:
         if len(self._pts) > self.keep:
             del self._pts[0]
 
+    def __len__(self) -> int:
+        return len(self._pts)
+
     def slope(self) -> float | None:
         """Value change per second, or ``None`` with fewer than two samples."""
         n = len(self._pts)

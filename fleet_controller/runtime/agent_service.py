@@ -54,6 +54,15 @@ JOURNAL_VERSION = 1
 #: approach height), and down.
 LEG_OUT, LEG_HOME, LEG_LAND = 0, 1, 2
 
+#: A flight whose abort is predicted before the customer ends its way out where the abort
+#: is predicted (a turn point): a vehicle whose agent is away at the abort turns there by
+#: itself. The point is planned from at least TURN_SAMPLES readings taken in the air (the
+#: ground reading that anchors the line can be stale and bends it), and planned again when
+#: the prediction moves by more than TURN_MOVE_S of flight, at most MAX_TURN_UPLOADS times.
+#: An abort with the parcel aboard has just the way out's energy for the way back, so the
+#: point is never past the prediction.
+TURN_SAMPLES, TURN_MOVE_S, MAX_TURN_UPLOADS = 3, 3.0, 5
+
 
 def _reported_as(outcome: str) -> str:
     """The report for an attempt's outcome (a failure is reported as an abort)."""
@@ -102,6 +111,15 @@ def _valid_journal(data: Any, uav_id: int) -> dict[str, Any]:
         raise ValueError(f"target {t!r}")
     if not (-90.0 <= t[0] <= 90.0 and -180.0 <= t[1] <= 180.0):
         raise ValueError(f"target {t!r} is not a latitude, longitude")
+    turn = data.setdefault("turn", None)  # absent in journals from before turn points
+    if turn is not None and not (
+        isinstance(turn, list)
+        and len(turn) == 2
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in turn)
+        and -90.0 <= turn[0] <= 90.0
+        and -180.0 <= turn[1] <= 180.0
+    ):
+        raise ValueError(f"turn {turn!r} is not a latitude, longitude")
     return data
 
 
@@ -223,6 +241,8 @@ class AgentService:
         self._offset = math.inf
         self._last_offset = math.nan
         self._target = (0.0, 0.0)
+        #: the way out ends here, short of the customer (the predicted abort), or None
+        self._turn: tuple[float, float] | None = None
         self._anchor: tuple[float, float] | None = None
         self._fault_until = -math.inf
         if self.state_path is not None and self.state_path.exists():
@@ -277,6 +297,7 @@ class AgentService:
             "reported": self._reported,
             "phase": None if self.phase is None else self.phase.value,
             "target": list(self._target),
+            "turn": None if self._turn is None else list(self._turn),
             # where our clock was (a restarted agent resumes its mission on the same clock)
             "wall_s": time.time(),
             "sim_s": self.clock.now(),
@@ -688,6 +709,7 @@ class AgentService:
         self.current_order = a.order_id
         self._reported = j["reported"]
         self._target = (j["target"][0], j["target"][1])
+        self._turn = None if j["turn"] is None else (j["turn"][0], j["turn"][1])
         now = self.clock.now()
         if a.outcome is None and not math.isfinite(a.soc_takeoff_percent):
             a.soc_takeoff_percent = self.soc()  # awarded, not yet off: the SoC now
@@ -764,6 +786,13 @@ class AgentService:
         leg = await mv.refresh_mission_index() if in_mission else None
         log.warning("UAV %d: resuming in %s, leg %s", self.uav_id, v.status.mode, leg)
         if a.outcome is None:
+            if in_mission and leg is not None and leg > LEG_OUT and self._turn is not None:
+                agent.aborted(now)  # it turned at the turn point while we were away
+                await self._report(a.order_id, "aborted", now)
+                self._save_policy()
+                self._changed()
+                await self._return_home()
+                return
             if in_mission and leg is not None and leg > LEG_OUT:  # delivered while away
                 with contextlib.suppress(LinkError):
                     await v.release_payload()
@@ -817,6 +846,7 @@ class AgentService:
             v.home, award.bearing_deg, max(award.distance_m - self.delivery_radius_m, 0.0)
         )
         self._target = (lat, lon)
+        self._turn = None
         if self.fly_missions:  # before arming: a vehicle that refuses it stays on the ground
             await v.upload_mission(self._legs())  # type: ignore[attr-defined]
         await v.arm()
@@ -842,8 +872,9 @@ class AgentService:
         """The delivery as a mission: :data:`LEG_OUT`, :data:`LEG_HOME`, :data:`LEG_LAND`."""
         home = self.vehicle.home
         low = min(self.approach_alt_m, self.cruise_alt_m)
+        out = self._turn if self._turn is not None else self._target
         return [
-            Waypoint(self._target[0], self._target[1], self.cruise_alt_m),
+            Waypoint(out[0], out[1], self.cruise_alt_m),
             Waypoint(home[0], home[1], low),
             Waypoint(home[0], home[1], 0.0, land=True),
         ]
@@ -939,6 +970,9 @@ class AgentService:
             t_anchor, soc_anchor = self._anchor
             trend.add(t_anchor - self._last_offset, soc_anchor)
         done_leg = LEG_OUT if phase is Phase.OUTBOUND else LEG_HOME
+        guard = self.fly_missions and phase is Phase.OUTBOUND and threshold is not None
+        turn_uploads = 0
+        air = LinearTrend(keep=12)  # readings in the air only, for the turn point
         on_leg = False  # the vehicle said it flies this leg (an older MISSION_CURRENT may lag)
         while True:
             now = self.clock.now()
@@ -950,6 +984,8 @@ class AgentService:
                     LandedState.ON_GROUND,
                 )
                 if (on_leg and leg is not None and leg > done_leg) or landing:
+                    if phase is Phase.OUTBOUND and self._turn is not None:
+                        return "aborted", now, None  # it turned at the turn point
                     return "arrived", now, None
             ev = watcher.observe(now, v.status, v.position)
             if ev is not None:
@@ -965,6 +1001,7 @@ class AgentService:
                     # step would fit a slope a hundred times too steep (an abort at once).
                     if b.soc_percent != last_soc:
                         trend.add(b.time_s, b.soc_percent)
+                        air.add(b.time_s, b.soc_percent)
                         last_soc = b.soc_percent
                     slope = trend.slope()
                     if base_threshold is not None and slope is not None and slope < 0:
@@ -992,6 +1029,19 @@ class AgentService:
                 elif p.ground_speed_m_s > 0.5 and (phase is Phase.OUTBOUND or predict_home):
                     t_arrive = t_p + left / p.ground_speed_m_s
             if (
+                guard
+                and t_cross is not None
+                and p is not None
+                and p.time_s > leg_p
+                and p.ground_speed_m_s > 0.5
+                and turn_uploads < MAX_TURN_UPLOADS
+                and len(air) >= TURN_SAMPLES
+                and (tc_air := air.time_at(threshold)) is not None
+                and await self._plan_turn(p, lat, lon, self._vehicle_to_clock(tc_air, False), t_p)
+            ):
+                turn_uploads += 1
+                continue
+            if (
                 t_arrive is not None
                 and t_arrive <= now
                 and (t_cross is None or t_arrive <= t_cross)
@@ -1003,6 +1053,34 @@ class AgentService:
                 x for x in (t_arrive, t_cross, now + 60.0, watcher.wake_s()) if x is not None
             )
             await self._next_sample_or(wake)
+
+    async def _plan_turn(self, p: Any, lat: float, lon: float, t_cross: float, t_p: float) -> bool:
+        """The abort is predicted at ``t_cross`` (our clock), the vehicle was at ``p`` at
+        ``t_p``: if that falls short of the customer, make the way out end there (a new
+        mission, uploaded in flight, as PX4 and ArduPilot SITL take it). True if the
+        mission was replaced."""
+        speed = p.ground_speed_m_s
+        margin_m = speed * TURN_MOVE_S
+        left = ground_distance_m(p.lat_deg, p.lon_deg, lat, lon)
+        d = speed * max(t_cross - t_p, 0.0)
+        if d >= left - margin_m:
+            return False  # the customer comes first
+        f = d / left
+        turn = (p.lat_deg + f * (lat - p.lat_deg), p.lon_deg + f * (lon - p.lon_deg))
+        prev = self._turn
+        if prev is not None and ground_distance_m(*prev, *turn) <= margin_m:
+            return False
+        self._turn = turn
+        self._write_journal()  # on record first: a turn there is an abort, not a delivery
+        try:
+            await self.vehicle.upload_mission(self._legs())  # type: ignore[attr-defined]
+        except LinkError as exc:
+            log.warning("UAV %d: no turn point (%s)", self.uav_id, exc)
+            self._turn = prev
+            self._write_journal()
+            return False
+        log.info("UAV %d: turn point %.0f m ahead", self.uav_id, d)
+        return True
 
     async def _outbound(self) -> tuple[str, float, MissionEvent | None]:
         """Fly to the customer; ``("delivered"|"aborted"|"failed"|"lost", sim time, event)``."""

@@ -180,3 +180,16 @@ async def test_the_sitl_mission_script_sees_what_real_autopilots_say(
     async with mav_sim.EmulatedFleet(cfg) as fleet:
         seen = await fly_mission(fleet.endpoints[0].pymavlink_url, 10.0)
     check_mission(autopilot, seen)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_a_mission_replaced_in_flight_turns_at_its_new_first_leg(
+    udp_ports, autopilot: str
+) -> None:
+    """The SITL script of ``test_*_takes_a_new_mission_in_flight``, against the personality."""
+    from sitl_tools import check_replan, replan_in_flight
+
+    cfg = mav_sim.EmulatorConfig(autopilot=autopilot, speedup=10.0, boot_s=0.0, port=udp_ports(1))
+    async with mav_sim.EmulatedFleet(cfg) as fleet:
+        seen = await replan_in_flight(fleet.endpoints[0].pymavlink_url, 10.0)
+    check_replan(seen)
