@@ -207,43 +207,53 @@ class Gcs:
 
 
 async def fly_mission(url: str, speedup: float) -> dict[str, object]:
-    """The delivery as a mission: upload (customer, home, land), take off, start, turn
-    home half way (an abort) with DO_SET_MISSION_CURRENT, and let it land by itself."""
-    seen: dict[str, object] = {}
+    """:func:`fly_mission_on` a pymavlink vehicle on ``url``."""
     async with MavlinkVehicle.from_url(url, link_config=LinkConfig(speedup=speedup)) as v:
-        await v.wait_ready(120)
-        h = v.home
-        far = offset_m(h[0], h[1], 160.0, 0.0)
-        await v.upload_mission(
-            [Waypoint(*far, 12.0), Waypoint(h[0], h[1], 3.0), Waypoint(h[0], h[1], 0.0, land=True)]
-        )
-        seen["index_after_upload"] = await v.refresh_mission_index()
-        await v.arm()
-        await v.takeoff(12.0)
-        async with asyncio.timeout(120):
-            while v.position is None or v.position.relative_alt_m < 11.0:
-                await asyncio.sleep(0.2)
-        await v.start_mission()
-        async with asyncio.timeout(120):
-            while distance_m(v.position.lat_deg, v.position.lon_deg, h[0], h[1]) < 80.0:
-                await asyncio.sleep(0.1)
-        seen["mode_out"] = v.status.mode
-        seen["index_out"] = v.mission_index
-        await v.set_mission_index(1)  # an abort: home now
-        farthest, legs = 0.0, []
-        async with asyncio.timeout(240):
-            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
-                p = v.position
-                farthest = max(farthest, distance_m(p.lat_deg, p.lon_deg, h[0], h[1]))
-                if v.mission_index not in legs:
-                    legs.append(v.mission_index)
-                await asyncio.sleep(0.1)
-        seen["legs_home"] = legs
-        p = v.position
-        seen["farthest_m"] = farthest
-        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
-        seen["mode_after"] = v.status.mode
-        seen["index_after"] = await v.refresh_mission_index()
+        return await fly_mission_on(v)
+
+
+async def fly_mission_on(v: Any) -> dict[str, object]:
+    """The delivery as a mission on the open vehicle ``v`` (a MissionVehicle): upload
+    (customer, home, land), take off, start, turn home half way (an abort) with
+    ``set_mission_index(1)``, and let it land by itself."""
+    seen: dict[str, object] = {}
+    await v.wait_ready(120)
+    h = v.home
+    far = offset_m(h[0], h[1], 160.0, 0.0)
+    await v.upload_mission(
+        [Waypoint(*far, 12.0), Waypoint(h[0], h[1], 3.0), Waypoint(h[0], h[1], 0.0, land=True)]
+    )
+    seen["index_after_upload"] = await v.refresh_mission_index()
+    await v.arm()
+    await v.takeoff(12.0)
+    async with asyncio.timeout(120):
+        while v.position is None or v.position.relative_alt_m < 11.0:
+            await asyncio.sleep(0.2)
+    await v.start_mission()
+    legs_out = []
+    async with asyncio.timeout(120):
+        while distance_m(v.position.lat_deg, v.position.lon_deg, h[0], h[1]) < 80.0:
+            if v.mission_index not in legs_out:
+                legs_out.append(v.mission_index)
+            await asyncio.sleep(0.1)
+    seen["legs_out"] = legs_out
+    seen["mode_out"] = v.status.mode
+    seen["index_out"] = v.mission_index
+    await v.set_mission_index(1)  # an abort: home now
+    farthest, legs = 0.0, []
+    async with asyncio.timeout(240):
+        while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
+            p = v.position
+            farthest = max(farthest, distance_m(p.lat_deg, p.lon_deg, h[0], h[1]))
+            if v.mission_index not in legs:
+                legs.append(v.mission_index)
+            await asyncio.sleep(0.1)
+    seen["legs_home"] = legs
+    p = v.position
+    seen["farthest_m"] = farthest
+    seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
+    seen["mode_after"] = v.status.mode
+    seen["index_after"] = await v.refresh_mission_index()
     return seen
 
 
