@@ -25,7 +25,18 @@ What comes from where:
   pymavlink vehicle: :class:`~fleet_controller.transports.vehicle_base.VehicleTime`);
   the battery otherwise from Telemetry's battery (stamped with the latest vehicle time);
   landed state, home, connection from Telemetry/System; mode, armed and emergency from
-  HEARTBEAT (so the mode names are the profile's, as with the pymavlink vehicle).
+  HEARTBEAT (so the mode names are the profile's, as with the pymavlink vehicle);
+- missions (:class:`~fleet_controller.core.vehicle.MissionVehicle`): the upload through
+  MissionRaw with the pymavlink vehicle's items (ArduPilot's home item 0, frames, the
+  profile's unset yaw; item 0 marked current, which MAVSDK requires of exactly one item),
+  the start through MissionRaw (DO_SET_MODE to the mission mode); the jump to a leg with
+  DO_SET_MISSION_CURRENT, where it is UNSUPPORTED (PX4) the MISSION_SET_CURRENT message
+  through MavlinkDirect until a MISSION_CURRENT shows it (MissionRaw's own
+  ``set_current_mission_item`` refuses any index until this instance uploaded or
+  downloaded the mission, so a restarted agent could not turn its vehicle home);
+  MISSION_CURRENT and MISSION_ITEM_REACHED read through MavlinkDirect (MissionRaw's
+  progress reports changes only, so a refresh could not tell a repeated MISSION_CURRENT
+  from none).
 
 Not possible through MAVSDK: MAVLink 2 signing (mavlink/MAVSDK#1060, "not planned"), so a
 signing key is refused; command timeouts and retries are MAVSDK's own (0.5 s wall, 3
@@ -45,18 +56,23 @@ from collections.abc import Callable, Sequence
 from contextlib import AsyncExitStack
 from typing import Any
 
-from fleet_controller.core.errors import ConfigError, LinkError, LinkTimeout
+from fleet_controller.core.errors import CommandRejected, ConfigError, LinkError, LinkTimeout
 from fleet_controller.core.vehicle import (
     BatterySample,
     LandedState,
     PositionSample,
     Vehicle,
     VehicleStatus,
+    Waypoint,
 )
 from fleet_controller.transports.mavlink.link import parse_url
 from fleet_controller.transports.mavlink.profiles import (
     ARDUPILOT,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL,
     MAV_FRAME_GLOBAL_INT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     PX4,
     AutopilotProfile,
 )
@@ -82,7 +98,13 @@ MAV_RESULT_UNSUPPORTED = 3
 MAV_RESULT_FAILED = 4
 MAV_RESULT_TEMPORARILY_REJECTED = 1
 CMD_DO_REPOSITION = 192
+CMD_DO_SET_MISSION_CURRENT = 224
 CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+MSG_MISSION_CURRENT = 42
+#: MISSION_SET_CURRENT / a refresh: sends and wall seconds each waits for MISSION_CURRENT
+#: (MAVSDK's own command pacing: 0.5 s, 3 retries)
+MISSION_TRIES, MISSION_TRY_S = 4, 0.5
 _PAYLOAD_PARAM = "SIM_PAYLOAD_KG"
 _LANDED = {
     1: LandedState.ON_GROUND,
@@ -284,6 +306,10 @@ class MavsdkVehicle(TelemetryState):
         self._loops = BackgroundTasks()
         self._plugins: dict[str, Any] = {}
         self._param_ok: bool | None = None
+        self._mission_seq: int | None = None  # MISSION_CURRENT.seq
+        self._mission_seen = 0  # MISSION_CURRENT messages heard
+        self._mission_count = 0  # items in the mission we uploaded
+        self._mission_lock = asyncio.Lock()
         self._entered = False
         self._closed = False
 
@@ -315,6 +341,7 @@ class MavsdkVehicle(TelemetryState):
         from mavsdk.plugins.action import Action
         from mavsdk.plugins.gripper import Gripper
         from mavsdk.plugins.mavlink_direct import MavlinkDirect
+        from mavsdk.plugins.mission_raw import MissionRaw
         from mavsdk.plugins.param import Param
         from mavsdk.plugins.telemetry import Telemetry
 
@@ -339,6 +366,7 @@ class MavsdkVehicle(TelemetryState):
         p = self._plugins
         p["action"], p["telemetry"] = Action(sys_), Telemetry(sys_)
         p["direct"], p["param"], p["gripper"] = MavlinkDirect(sys_), Param(sys_), Gripper(sys_)
+        p["mission"] = MissionRaw(sys_)
         b, direct, tel = self._bridge, p["direct"], p["telemetry"]
         self._connected = bool(sys_.is_connected())
         sys_.subscribe_is_connected(lambda c, _ud: b.call(self._on_connected, c))
@@ -347,6 +375,8 @@ class MavsdkVehicle(TelemetryState):
             ("GLOBAL_POSITION_INT", self._on_position),
             ("NAMED_VALUE_FLOAT", self._on_named_value),
             ("SYSTEM_TIME", self._on_system_time),
+            ("MISSION_CURRENT", self._on_mission_current),
+            ("MISSION_ITEM_REACHED", self._on_mission_reached),
         ):
             direct.subscribe_message(name, lambda m, _ud, h=handler: b.call(self._direct, h, m))
         tel.subscribe_battery(lambda bat, _ud: b.call(self._on_battery, bat))
@@ -466,6 +496,22 @@ class MavsdkVehicle(TelemetryState):
 
     def _on_system_time(self, f: dict[str, Any]) -> None:
         self._time(f, "SYSTEM_TIME")
+
+    def _on_mission_current(self, f: dict[str, Any]) -> None:
+        with contextlib.suppress(KeyError, TypeError, ValueError):
+            self._mission_seq = int(f["seq"])
+            self._mission_seen += 1
+
+    def _on_mission_reached(self, f: dict[str, Any]) -> None:
+        # ArduPilot sends MISSION_CURRENT only in its streams, but says every item reached:
+        # the vehicle is on the next one (as the pymavlink vehicle reads it)
+        try:
+            seq = int(f["seq"])
+        except (KeyError, TypeError, ValueError):
+            return
+        last = self._mission_count - 1  # the landing is the end: nothing after it
+        if (self._mission_seq is None or seq >= self._mission_seq) and seq < last:
+            self._mission_seq = seq + 1
 
     def _on_battery(self, bat: Any) -> None:
         if self._has_soc_value:
@@ -675,6 +721,119 @@ class MavsdkVehicle(TelemetryState):
         if getattr(result, "name", "") != "SUCCESS":
             raise command_rejected(f"sysid {self.sysid}: set rate {kind}", 511, 2)
 
+    # ------------------------------------------------------------------ missions
+
+    @property
+    def mission_index(self) -> int | None:
+        """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
+        was heard since the last upload (or the vehicle flies its home item)."""
+        if self._mission_seq is None or self._profile is None:
+            return None
+        index = self._mission_seq - self._profile.mission_offset
+        return index if index >= 0 else None
+
+    def _mission_items(self, waypoints: Sequence[Waypoint]) -> list[Any]:
+        """MissionRaw items for ``waypoints``: the pymavlink vehicle's MISSION_ITEM_INTs
+        (ArduPilot: home first), item 0 current (MAVSDK refuses an upload without exactly
+        one current item; both autopilots start from what the upload then sets)."""
+        prof = self._profile
+        assert prof is not None
+        yaw = prof.unset_param  # PX4: NaN keeps its heading; ArduPilot: 0
+        item = _mission_item
+        items: list[Any] = []
+        if prof.mission_home_item:
+            h = self.home
+            xyz = (round(h[0] * 1e7), round(h[1] * 1e7), h[2])
+            items.append(item(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0.0, xyz))
+        for w in waypoints:
+            cmd = MAV_CMD_NAV_LAND if w.land else MAV_CMD_NAV_WAYPOINT
+            z = 0.0 if w.land else w.relative_alt_m
+            xyz = (round(w.lat_deg * 1e7), round(w.lon_deg * 1e7), z)
+            items.append(item(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd, yaw, xyz))
+        return items
+
+    async def upload_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """Upload ``waypoints`` as the vehicle's mission (MissionRaw: MISSION_COUNT, an
+        item per request, MISSION_ACK, with MAVSDK's resends) and make its first leg the
+        current item (PX4 keeps the item it ended its last mission on across an upload).
+        A refusal raises CommandRejected; silence raises LinkTimeout."""
+        self._ensure_open()
+        if not waypoints:
+            raise ValueError("a mission needs at least one waypoint")
+        items = self._mission_items(waypoints)
+        mission = self._plugins["mission"]
+        async with self._mission_lock:
+            await self._action("mission upload", lambda cb: mission.upload_mission_async(items, cb))
+            self._mission_seq = None  # the next MISSION_CURRENT says
+            self._mission_count = len(items)
+        await self.set_mission_index(0)
+
+    async def start_mission(self) -> None:
+        """Fly the mission from its current leg: MissionRaw's start (DO_SET_MODE to the
+        mission mode: ArduPilot AUTO, PX4 AUTO.MISSION)."""
+        self._ensure_open()
+        await self._action("start mission", self._plugins["mission"].start_mission_async)
+        prof = self._profile
+        assert prof is not None
+        self._custom_mode = prof.modes[prof.mission_mode]  # the next HEARTBEAT confirms
+        self._status_changed()
+
+    async def set_mission_index(self, index: int) -> None:
+        """Go on with leg ``index`` at once: DO_SET_MISSION_CURRENT (ArduPilot), or, where
+        that command is UNSUPPORTED (PX4), the MISSION_SET_CURRENT message until a
+        MISSION_CURRENT shows it."""
+        if index < 0:
+            raise ValueError(f"index must be >= 0, got {index!r}")
+        self._ensure_open()
+        assert self._profile is not None
+        seq = index + self._profile.mission_offset
+        try:
+            await self._command_long(CMD_DO_SET_MISSION_CURRENT, float(seq))
+        except CommandRejected as exc:
+            if getattr(exc, "result", None) != MAV_RESULT_UNSUPPORTED:
+                raise
+            await self._set_current_message(seq)
+        self._mission_seq = seq
+
+    async def _set_current_message(self, seq: int) -> None:
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"target_system": self.sysid, "target_component": 1, "seq": seq}
+        msg = MavlinkMessage(message_name="MISSION_SET_CURRENT", system_id=0, component_id=0,
+                             target_system_id=self.sysid, target_component_id=1,
+                             fields_json=json.dumps(fields))  # fmt: skip
+        direct = self._plugins["direct"]
+        for _ in range(MISSION_TRIES):
+            seen = self._mission_seen
+            direct.send_message(msg)  # queued at once (no callback form)
+            if await self._mission_current_after(
+                seen, MISSION_TRY_S, lambda: self._mission_seq == seq
+            ):
+                return
+        raise LinkTimeout(f"sysid {self.sysid}: MISSION_SET_CURRENT {seq} not confirmed")
+
+    async def _mission_current_after(
+        self, seen: int, wait_s: float, pred: Callable[[], bool] = lambda: True
+    ) -> bool:
+        """Whether a MISSION_CURRENT (with ``pred``) came after the ``seen``-th, waiting up
+        to ``wait_s`` wall seconds."""
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(wait_s):
+                while not (self._mission_seen != seen and pred()) and not self._closed:
+                    self._updated.clear()
+                    await self._updated.wait()
+        return self._mission_seen != seen and pred()
+
+    async def refresh_mission_index(self) -> int | None:
+        """REQUEST_MESSAGE MISSION_CURRENT and wait for it (MAVSDK's command pacing)."""
+        self._ensure_open()
+        seen = self._mission_seen
+        with contextlib.suppress(LinkError):
+            await self._command_long(CMD_REQUEST_MESSAGE, float(MSG_MISSION_CURRENT))
+        if await self._mission_current_after(seen, MISSION_TRIES * MISSION_TRY_S):
+            return self.mission_index
+        return None
+
     # ------------------------------------------------------------------ raw commands
 
     async def _send_command(self, name: str, fields: dict[str, Any]) -> None:
@@ -729,6 +888,18 @@ class MavsdkVehicle(TelemetryState):
             "z": xyz[2],
         }
         await self._send_command("COMMAND_INT", fields)
+
+
+def _mission_item(
+    seq: int, frame: int, command: int, yaw: float, xyz: tuple[int, int, float]
+) -> Any:
+    """A MissionRaw item: MISSION_ITEM_INT's fields (params 1-3 zero, autocontinue)."""
+    from mavsdk.plugins.mission_raw import MissionItem
+
+    x, y, z = xyz
+    return MissionItem(seq=seq, frame=frame, command=command, current=int(seq == 0),
+                       autocontinue=1, param1=0.0, param2=0.0, param3=0.0, param4=yaw,
+                       x=x, y=y, z=z, mission_type=0)  # fmt: skip
 
 
 def _raise_for(sysid: int, what: str, result: Any) -> None:
