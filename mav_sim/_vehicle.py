@@ -1017,6 +1017,10 @@ class EmulatedVehicle:
                 return
             if cmd == M.MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.param2) and it.param2 > 0:
                 self._set_setting("speed_m_s", it.param2)
+            if cmd == M.MAV_CMD_DO_GRIPPER and int(it.param2) == M.GRIPPER_ACTION_RELEASE:
+                self.set_param("SIM_PAYLOAD_KG", 0.0)
+                if self.profile.name == "ardupilot":
+                    self._say("Gripper Released")
             self._set_current(self.mission_current + 1)  # a DO command is done at once
         self._hold_here()  # the mission is over: hold where it ended
 

@@ -152,9 +152,11 @@ async def test_fleet_run_flies_missions_with_the_mavsdk_backend(autopilot: str) 
     (run,) = runs
     assert all(a.fly_missions for a in run.agents)  # MavsdkVehicle flies missions
     assert not any(a.mission_failures for a in run.agents), [a.mission_failures for a in run.agents]
-    legs = 4 if autopilot == "ardupilot" else 3
+    # the three legs and the DO_GRIPPER at the customer (ArduPilot: home first); a turn
+    # point replaces the customer leg and its gripper
+    items = 5 if autopilot == "ardupilot" else 4
     flown = [v for v in run.emulator.vehicles if v.mission]
-    assert flown and all(len(v.mission) == legs for v in flown)
+    assert flown and all(len(v.mission) in (items, items - 1) for v in flown)
 
 
 def test_mavsdk_backend_refuses_a_signing_key() -> None:

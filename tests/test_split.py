@@ -540,8 +540,13 @@ async def test_agents_killed_in_flight_and_restarted_lose_nothing(
         assert rc == 0, procs.log("fc")
         await procs.stop_all()
         states = [fleet.state(i) for i in range(UAVS)]
+        lost = {
+            i: (list(fleet.vehicles[i].history)[-12:], list(fleet.vehicles[i].mode_log)[-8:])
+            for i, st in enumerate(states)
+            if st.lost
+        }
     assert len(kills) >= 2, kills
-    assert not any(st.lost for st in states), (kills, states)
+    assert not lost, (kills, lost)
     m = fc_result(procs, "fc")
     print(f"{len(kills)} kills: {kills}; FC: {m['orders']} orders, {m['delivered']} delivered, "
           f"{m['aborted']} aborted, {m['lost']} lost, {m['pending']} pending")  # fmt: skip

@@ -88,12 +88,14 @@ class VehicleStatus:
 @dataclass(frozen=True, slots=True)
 class Waypoint:
     """One leg of a mission the autopilot flies on its own: to ``(lat, lon)`` at
-    ``relative_alt_m`` above home, then on to the next (``land``: and land there)."""
+    ``relative_alt_m`` above home, then on to the next (``land``: and land there;
+    ``release``: open the gripper there first)."""
 
     lat_deg: float
     lon_deg: float
     relative_alt_m: float
     land: bool = False
+    release: bool = False
 
     def __post_init__(self) -> None:
         if not (
@@ -213,4 +215,9 @@ class MissionVehicle(Vehicle, Protocol):
 
     async def refresh_mission_index(self) -> int | None:
         """Ask the vehicle which leg it flies (MISSION_CURRENT); None if it does not say."""
+        ...  # pragma: no cover - protocol
+
+    def expect_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """The vehicle holds this mission already (uploaded by an earlier run of the
+        agent): read its MISSION_CURRENT as legs of it."""
         ...  # pragma: no cover - protocol

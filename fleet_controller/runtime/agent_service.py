@@ -775,14 +775,16 @@ class AgentService:
 
     async def _resume_mission(self, a: Attempt, j: dict[str, Any]) -> None:
         """Resumed in the air, flying missions. A vehicle in its mission mode flew on
-        alone: past the customer with no outcome on record, it delivered (an abort is on
-        record before the turn home); an outcome on record with the vehicle still on its
-        way out means the turn was not sent. A vehicle not in its mission mode (killed
-        between the take-off and the start) gets the mission again, from its leg."""
+        alone: past its turn point, that was the abort; past the customer with no outcome
+        on record, it delivered (the mission's DO_GRIPPER). An outcome on record with the
+        vehicle still on its way out means the turn was not sent. A vehicle not in its
+        mission mode (killed between the take-off and the start) gets the mission again,
+        from its leg."""
         agent, v = self.agent, self.vehicle
         mv: Any = v
         now = self.clock.now()
         in_mission = v.status.mode == MISSION_MODES.get(getattr(v, "autopilot", ""))
+        mv.expect_mission(self._legs())  # what the last run uploaded (the journal says)
         leg = await mv.refresh_mission_index() if in_mission else None
         log.warning("UAV %d: resuming in %s, leg %s", self.uav_id, v.status.mode, leg)
         if a.outcome is None:
@@ -793,9 +795,9 @@ class AgentService:
                 self._changed()
                 await self._return_home()
                 return
-            if in_mission and leg is not None and leg > LEG_OUT:  # delivered while away
-                with contextlib.suppress(LinkError):
-                    await v.release_payload()
+            if in_mission and leg is not None and leg > LEG_OUT:
+                # past the customer while we were away: the mission's DO_GRIPPER released
+                # the parcel there
                 agent.delivered(now)
                 await self._report(a.order_id, "delivered", now)
                 self._save_policy()
@@ -873,8 +875,8 @@ class AgentService:
         home = self.vehicle.home
         low = min(self.approach_alt_m, self.cruise_alt_m)
         out = self._turn if self._turn is not None else self._target
-        return [
-            Waypoint(out[0], out[1], self.cruise_alt_m),
+        return [  # at the customer the autopilot opens the gripper itself (DO_GRIPPER)
+            Waypoint(out[0], out[1], self.cruise_alt_m, release=self._turn is None),
             Waypoint(home[0], home[1], low),
             Waypoint(home[0], home[1], 0.0, land=True),
         ]

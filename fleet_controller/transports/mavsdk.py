@@ -68,13 +68,17 @@ from fleet_controller.core.vehicle import (
 from fleet_controller.transports.mavlink.link import parse_url
 from fleet_controller.transports.mavlink.profiles import (
     ARDUPILOT,
-    MAV_CMD_NAV_LAND,
-    MAV_CMD_NAV_WAYPOINT,
-    MAV_FRAME_GLOBAL,
     MAV_FRAME_GLOBAL_INT,
-    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     PX4,
     AutopilotProfile,
+)
+from fleet_controller.transports.mission_plan import (
+    MissionPlan,
+    PlannedItem,
+    current_after_reached,
+    leg_index,
+    leg_seq,
+    plan_mission,
 )
 from fleet_controller.transports.vehicle_base import (
     BackgroundTasks,
@@ -308,7 +312,7 @@ class MavsdkVehicle(TelemetryState):
         self._param_ok: bool | None = None
         self._mission_seq: int | None = None  # MISSION_CURRENT.seq
         self._mission_seen = 0  # MISSION_CURRENT messages heard
-        self._mission_count = 0  # items in the mission we uploaded
+        self._plan: MissionPlan | None = None  # the mission we uploaded (or expect)
         self._mission_lock = asyncio.Lock()
         self._entered = False
         self._closed = False
@@ -509,9 +513,9 @@ class MavsdkVehicle(TelemetryState):
             seq = int(f["seq"])
         except (KeyError, TypeError, ValueError):
             return
-        last = self._mission_count - 1  # the landing is the end: nothing after it
-        if (self._mission_seq is None or seq >= self._mission_seq) and seq < last:
-            self._mission_seq = seq + 1
+        nxt = current_after_reached(self._plan, seq, self._mission_seq)
+        if nxt is not None:
+            self._mission_seq = nxt
 
     def _on_battery(self, bat: Any) -> None:
         if self._has_soc_value:
@@ -727,30 +731,20 @@ class MavsdkVehicle(TelemetryState):
     def mission_index(self) -> int | None:
         """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
         was heard since the last upload (or the vehicle flies its home item)."""
-        if self._mission_seq is None or self._profile is None:
+        if self._profile is None:
             return None
-        index = self._mission_seq - self._profile.mission_offset
-        return index if index >= 0 else None
+        return leg_index(self._plan, self._mission_seq, self._profile.mission_offset)
 
-    def _mission_items(self, waypoints: Sequence[Waypoint]) -> list[Any]:
-        """MissionRaw items for ``waypoints``: the pymavlink vehicle's MISSION_ITEM_INTs
-        (ArduPilot: home first), item 0 current (MAVSDK refuses an upload without exactly
-        one current item; both autopilots start from what the upload then sets)."""
-        prof = self._profile
-        assert prof is not None
-        yaw = prof.unset_param  # PX4: NaN keeps its heading; ArduPilot: 0
-        item = _mission_item
-        items: list[Any] = []
-        if prof.mission_home_item:
-            h = self.home
-            xyz = (round(h[0] * 1e7), round(h[1] * 1e7), h[2])
-            items.append(item(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0.0, xyz))
-        for w in waypoints:
-            cmd = MAV_CMD_NAV_LAND if w.land else MAV_CMD_NAV_WAYPOINT
-            z = 0.0 if w.land else w.relative_alt_m
-            xyz = (round(w.lat_deg * 1e7), round(w.lon_deg * 1e7), z)
-            items.append(item(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd, yaw, xyz))
-        return items
+    def expect_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """The vehicle holds this mission already: read MISSION_CURRENT against it."""
+        assert self._profile is not None
+        self._plan = plan_mission(self._profile, self.home, waypoints)
+
+    def _mission_items(self, plan: MissionPlan) -> list[Any]:
+        """MissionRaw items for ``plan`` (the pymavlink vehicle's items), item 0 current
+        (MAVSDK refuses an upload without exactly one current item; both autopilots start
+        from what the upload then sets)."""
+        return [_mission_item(seq, it) for seq, it in enumerate(plan.items)]
 
     async def upload_mission(self, waypoints: Sequence[Waypoint]) -> None:
         """Upload ``waypoints`` as the vehicle's mission (MissionRaw: MISSION_COUNT, an
@@ -760,12 +754,14 @@ class MavsdkVehicle(TelemetryState):
         self._ensure_open()
         if not waypoints:
             raise ValueError("a mission needs at least one waypoint")
-        items = self._mission_items(waypoints)
+        assert self._profile is not None
+        plan = plan_mission(self._profile, self.home, waypoints)
+        items = self._mission_items(plan)
         mission = self._plugins["mission"]
         async with self._mission_lock:
             await self._action("mission upload", lambda cb: mission.upload_mission_async(items, cb))
             self._mission_seq = None  # the next MISSION_CURRENT says
-            self._mission_count = len(items)
+            self._plan = plan
         await self.set_mission_index(0)
 
     async def start_mission(self) -> None:
@@ -786,7 +782,7 @@ class MavsdkVehicle(TelemetryState):
             raise ValueError(f"index must be >= 0, got {index!r}")
         self._ensure_open()
         assert self._profile is not None
-        seq = index + self._profile.mission_offset
+        seq = leg_seq(self._plan, index, self._profile.mission_offset)
         try:
             await self._command_long(CMD_DO_SET_MISSION_CURRENT, float(seq))
         except CommandRejected as exc:
@@ -890,16 +886,14 @@ class MavsdkVehicle(TelemetryState):
         await self._send_command("COMMAND_INT", fields)
 
 
-def _mission_item(
-    seq: int, frame: int, command: int, yaw: float, xyz: tuple[int, int, float]
-) -> Any:
-    """A MissionRaw item: MISSION_ITEM_INT's fields (params 1-3 zero, autocontinue)."""
+def _mission_item(seq: int, it: PlannedItem) -> Any:
+    """A MissionRaw item: MISSION_ITEM_INT's fields (autocontinue)."""
     from mavsdk.plugins.mission_raw import MissionItem
 
-    x, y, z = xyz
-    return MissionItem(seq=seq, frame=frame, command=command, current=int(seq == 0),
-                       autocontinue=1, param1=0.0, param2=0.0, param3=0.0, param4=yaw,
-                       x=x, y=y, z=z, mission_type=0)  # fmt: skip
+    p1, p2, p3, p4 = it.params
+    return MissionItem(seq=seq, frame=it.frame, command=it.command, current=int(seq == 0),
+                       autocontinue=1, param1=p1, param2=p2, param3=p3, param4=p4,
+                       x=it.x, y=it.y, z=it.z, mission_type=0)  # fmt: skip
 
 
 def _raise_for(sysid: int, what: str, result: Any) -> None:

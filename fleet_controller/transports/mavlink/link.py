@@ -72,6 +72,13 @@ from fleet_controller.transports.mavlink.signing import (
     SigningTimestamps,
     wall_ticks,
 )
+from fleet_controller.transports.mission_plan import (
+    MissionPlan,
+    current_after_reached,
+    leg_index,
+    leg_seq,
+    plan_mission,
+)
 from fleet_controller.transports.vehicle_base import (
     BackgroundTasks,
     TelemetryState,
@@ -985,7 +992,7 @@ class MavlinkVehicle(TelemetryState):
         self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
         self._mission_seq: int | None = None  # MISSION_CURRENT.seq
         self._mission_seen = 0  # MISSION_CURRENT messages heard
-        self._mission_count = 0  # items in the mission we uploaded
+        self._plan: MissionPlan | None = None  # the mission we uploaded (or expect)
         self._mission_replies: asyncio.Queue[tuple[str, int]] | None = None
         self._mission_lock = asyncio.Lock()
         self._loops = BackgroundTasks()
@@ -1195,10 +1202,9 @@ class MavlinkVehicle(TelemetryState):
     def _on_mission_reached(self, msg: Any) -> None:
         # ArduPilot sends MISSION_CURRENT only in its streams, but says every item reached:
         # the vehicle is on the next one
-        seq = int(msg.seq)
-        last = self._mission_count - 1  # the landing is the end: nothing after it
-        if (self._mission_seq is None or seq >= self._mission_seq) and seq < last:
-            self._mission_seq = seq + 1
+        nxt = current_after_reached(self._plan, int(msg.seq), self._mission_seq)
+        if nxt is not None:
+            self._mission_seq = nxt
 
     def _on_position(self, msg: Any) -> None:
         if not (abs(msg.lat) <= 900_000_000 and abs(msg.lon) <= 1_800_000_000):
@@ -1732,35 +1738,23 @@ class MavlinkVehicle(TelemetryState):
     def mission_index(self) -> int | None:
         """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
         was heard since the last upload (or the vehicle flies its home item)."""
-        if self._mission_seq is None or self._profile is None:
+        if self._profile is None:
             return None
-        index = self._mission_seq - self._profile.mission_offset
-        return index if index >= 0 else None
+        return leg_index(self._plan, self._mission_seq, self._profile.mission_offset)
 
-    def _mission_items(self, waypoints: Sequence[Waypoint]) -> list[Any]:
-        """MISSION_ITEM_INT messages for ``waypoints`` (ArduPilot: home first)."""
-        prof = self.profile
-        yaw = prof.unset_param  # PX4: NaN keeps its heading; ArduPilot: 0
-        items: list[Any] = []
-        if prof.mission_home_item:
-            h = self.home
-            xyz = (round(h[0] * 1e7), round(h[1] * 1e7), h[2])
-            items.append(self._item(0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 0.0, xyz))
-        for w in waypoints:
-            cmd = M.MAV_CMD_NAV_LAND if w.land else M.MAV_CMD_NAV_WAYPOINT
-            z = 0.0 if w.land else w.relative_alt_m
-            xyz = (round(w.lat_deg * 1e7), round(w.lon_deg * 1e7), z)
-            frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-            items.append(self._item(len(items), frame, cmd, yaw, xyz))
+    def expect_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """The vehicle holds this mission already: read MISSION_CURRENT against it."""
+        self._plan = plan_mission(self.profile, self.home, waypoints)
+
+    def _mission_items(self, plan: MissionPlan) -> list[Any]:
+        """MISSION_ITEM_INT messages for ``plan``."""
+        mav = self.link.mav
+        items = []
+        for seq, it in enumerate(plan.items):
+            p1, p2, p3, p4 = it.params
+            head = (self.sysid, self.compid, seq, it.frame, it.command, 0, 1)
+            items.append(mav.mission_item_int_encode(*head, p1, p2, p3, p4, it.x, it.y, it.z))
         return items
-
-    def _item(
-        self, seq: int, frame: int, command: int, yaw: float, xyz: tuple[int, int, float]
-    ) -> Any:
-        x, y, z = xyz
-        return self.link.mav.mission_item_int_encode(
-            self.sysid, self.compid, seq, frame, command, 0, 1, 0.0, 0.0, 0.0, yaw, x, y, z
-        )
 
     async def upload_mission(self, waypoints: Sequence[Waypoint]) -> None:
         """Upload ``waypoints`` as the vehicle's mission (MISSION_COUNT, an item per
@@ -1775,7 +1769,8 @@ class MavlinkVehicle(TelemetryState):
         self._ensure_open()
         if not waypoints:
             raise ValueError("a mission needs at least one waypoint")
-        items = self._mission_items(waypoints)
+        plan = plan_mission(self.profile, self.home, waypoints)
+        items = self._mission_items(plan)
         assert self.sysid is not None
         per_try, tries = self._pacing(self._airborne())
         loop = asyncio.get_running_loop()
@@ -1799,7 +1794,7 @@ class MavlinkVehicle(TelemetryState):
                     if kind == "ack":
                         if value == MAV_MISSION_ACCEPTED:
                             self._mission_seq = None  # the next MISSION_CURRENT says
-                            self._mission_count = len(items)
+                            self._plan = plan
                             return
                         name = M.enums["MAV_MISSION_RESULT"].get(value)
                         raise command_rejected(
@@ -1831,7 +1826,7 @@ class MavlinkVehicle(TelemetryState):
         MISSION_CURRENT shows it."""
         if index < 0:
             raise ValueError(f"index must be >= 0, got {index!r}")
-        seq = index + self.profile.mission_offset
+        seq = leg_seq(self._plan, index, self.profile.mission_offset)
         try:
             await self._command(CMD_DO_SET_MISSION_CURRENT, float(seq))
         except CommandRejected as exc:
