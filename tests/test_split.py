@@ -321,7 +321,14 @@ async def test_fc_and_agents_over_mqtt(
             await procs.wait_ready("fc")
             url = procs.log("fc").split("web view at ", 1)[1].split()[0]
             await obs.wait_for(lambda: any(isinstance(m, Award) for m in obs.messages), "award")
-            frame = json.loads(await asyncio.to_thread(_http_get, url + "frame.json"))
+            # every UAV as the FC hears it: an agent that came up last may not have been
+            # heard at the first award (a status per wall second), so read the view until
+            # each one is known (or 30 s; the assertions below then tell)
+            for _ in range(60):
+                frame = json.loads(await asyncio.to_thread(_http_get, url + "frame.json"))
+                if all(u["state"] != "unknown" for u in frame["uavs"]):
+                    break
+                await asyncio.sleep(0.5)
         if broker_restart:
             await obs.wait_for(
                 lambda: any(r.outcome == "delivered" for r in obs.of(DeliveryReport)),
