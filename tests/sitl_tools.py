@@ -224,12 +224,7 @@ async def fly_mission_on(v: Any) -> dict[str, object]:
         [Waypoint(*far, 12.0), Waypoint(h[0], h[1], 3.0), Waypoint(h[0], h[1], 0.0, land=True)]
     )
     seen["index_after_upload"] = await v.refresh_mission_index()
-    await v.arm()
-    await v.takeoff(12.0)
-    async with asyncio.timeout(120):
-        while v.position is None or v.position.relative_alt_m < 11.0:
-            await asyncio.sleep(0.2)
-    await v.start_mission()
+    await climb_and_start(v)
     legs_out = []
     async with asyncio.timeout(120):
         while distance_m(v.position.lat_deg, v.position.lon_deg, h[0], h[1]) < 80.0:
@@ -288,12 +283,7 @@ async def replan_in_flight(url: str, speedup: float) -> dict[str, object]:
         h = v.home
         home_legs = [Waypoint(h[0], h[1], 3.0), Waypoint(h[0], h[1], 0.0, land=True)]
         await v.upload_mission([Waypoint(*offset_m(h[0], h[1], 160.0, 0.0), 12.0), *home_legs])
-        await v.arm()
-        await v.takeoff(12.0)
-        async with asyncio.timeout(120):
-            while v.position is None or v.position.relative_alt_m < 11.0:
-                await asyncio.sleep(0.2)
-        await v.start_mission()
+        await climb_and_start(v)
         async with asyncio.timeout(120):
             while distance_m(v.position.lat_deg, v.position.lon_deg, h[0], h[1]) < 40.0:
                 await asyncio.sleep(0.1)
@@ -315,3 +305,13 @@ def check_replan(seen: dict[str, object]) -> None:
     """:func:`replan_in_flight` turned at the new first leg and landed at home."""
     assert 70.0 < float(seen["farthest_m"]) < 100.0, seen  # type: ignore[arg-type]
     assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]
+
+
+async def climb_and_start(v: Any) -> None:
+    """Arm, take off to 12 m, and start the uploaded mission once there."""
+    await v.arm()
+    await v.takeoff(12.0)
+    async with asyncio.timeout(120):
+        while v.position is None or v.position.relative_alt_m < 11.0:
+            await asyncio.sleep(0.2)
+    await v.start_mission()

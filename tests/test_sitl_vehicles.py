@@ -17,6 +17,7 @@ import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from sitl_tools import check_mission, check_replan, fly_mission, replan_in_flight
@@ -98,61 +99,45 @@ async def test_arducopter_accepts_every_command(tmp_path: Path) -> None:
         await _fly(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0, px4=False)
 
 
-@pytest.mark.asyncio
-async def test_px4_sih_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
+async def _on_px4(tmp_path: Path, n: int, script: Any) -> Any:
+    """``script(url, speedup)`` against a PX4 SIH instance ``n`` started for it."""
     binary = os.environ.get("PX4_SITL")
     if not binary:
         pytest.skip("PX4_SITL is not set")
-    n = 8
     env = {**os.environ, "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim",
            "PX4_SIM_SPEED_FACTOR": "5", "PX4_PARAM_SIM_BAT_ENABLE": "1"}  # fmt: skip
     with _started([binary, "-d", "-i", str(n)], tmp_path, env):
-        seen = await fly_mission(f"udpin:127.0.0.1:{14540 + n}", 5.0)
-    print(seen)
-    check_mission("px4", seen)
+        return await script(f"udpin:127.0.0.1:{14540 + n}", 5.0)
+
+
+async def _on_arducopter(tmp_path: Path, i: int, script: Any) -> Any:
+    """``script(url, speedup)`` against an ArduCopter instance ``i`` started for it."""
+    binary = os.environ.get("ARDUCOPTER")
+    if not binary:
+        pytest.skip("ARDUCOPTER is not set")
+    parm = Path(binary).parents[3] / "Tools/autotest/default_params/copter.parm"
+    cmd = [binary, "--model", "quad", "--speedup", "10", "--defaults", str(parm), "-I", str(i),
+           "--sysid", str(i + 1), "-w", "--serial0", "tcp:0"]  # fmt: skip
+    with _started(cmd, tmp_path, dict(os.environ)):
+        time.sleep(1.0)
+        return await script(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0)
+
+
+@pytest.mark.asyncio
+async def test_px4_sih_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
+    check_mission("px4", await _on_px4(tmp_path, 8, fly_mission))
 
 
 @pytest.mark.asyncio
 async def test_arducopter_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
-    binary = os.environ.get("ARDUCOPTER")
-    if not binary:
-        pytest.skip("ARDUCOPTER is not set")
-    i = 8
-    parm = Path(binary).parents[3] / "Tools/autotest/default_params/copter.parm"
-    cmd = [binary, "--model", "quad", "--speedup", "10", "--defaults", str(parm), "-I", str(i),
-           "--sysid", str(i + 1), "-w", "--serial0", "tcp:0"]  # fmt: skip
-    with _started(cmd, tmp_path, dict(os.environ)):
-        time.sleep(1.0)
-        seen = await fly_mission(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0)
-    print(seen)
-    check_mission("ardupilot", seen)
+    check_mission("ardupilot", await _on_arducopter(tmp_path, 8, fly_mission))
 
 
 @pytest.mark.asyncio
 async def test_px4_sih_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
-    binary = os.environ.get("PX4_SITL")
-    if not binary:
-        pytest.skip("PX4_SITL is not set")
-    n = 8
-    env = {**os.environ, "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim",
-           "PX4_SIM_SPEED_FACTOR": "5", "PX4_PARAM_SIM_BAT_ENABLE": "1"}  # fmt: skip
-    with _started([binary, "-d", "-i", str(n)], tmp_path, env):
-        seen = await replan_in_flight(f"udpin:127.0.0.1:{14540 + n}", 5.0)
-    print(seen)
-    check_replan(seen)
+    check_replan(await _on_px4(tmp_path, 8, replan_in_flight))
 
 
 @pytest.mark.asyncio
 async def test_arducopter_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
-    binary = os.environ.get("ARDUCOPTER")
-    if not binary:
-        pytest.skip("ARDUCOPTER is not set")
-    i = 8
-    parm = Path(binary).parents[3] / "Tools/autotest/default_params/copter.parm"
-    cmd = [binary, "--model", "quad", "--speedup", "10", "--defaults", str(parm), "-I", str(i),
-           "--sysid", str(i + 1), "-w", "--serial0", "tcp:0"]  # fmt: skip
-    with _started(cmd, tmp_path, dict(os.environ)):
-        time.sleep(1.0)
-        seen = await replan_in_flight(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0)
-    print(seen)
-    check_replan(seen)
+    check_replan(await _on_arducopter(tmp_path, 8, replan_in_flight))

@@ -73,10 +73,10 @@ from fleet_controller.transports.mavlink.profiles import (
     AutopilotProfile,
 )
 from fleet_controller.transports.mission_plan import (
+    MissionLegs,
     MissionPlan,
     PlannedItem,
     current_after_reached,
-    leg_index,
     leg_seq,
     plan_mission,
 )
@@ -283,7 +283,7 @@ class MavsdkNetwork:
         return MavsdkVehicle(self, self._systems[found], found, uav_id=uav_id)
 
 
-class MavsdkVehicle(TelemetryState):
+class MavsdkVehicle(MissionLegs, TelemetryState):
     """One system on a :class:`MavsdkNetwork`, a :class:`~fleet_controller.core.vehicle.
     Vehicle` (see the module docstring for what each part uses)."""
 
@@ -726,19 +726,6 @@ class MavsdkVehicle(TelemetryState):
             raise command_rejected(f"sysid {self.sysid}: set rate {kind}", 511, 2)
 
     # ------------------------------------------------------------------ missions
-
-    @property
-    def mission_index(self) -> int | None:
-        """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
-        was heard since the last upload (or the vehicle flies its home item)."""
-        if self._profile is None:
-            return None
-        return leg_index(self._plan, self._mission_seq, self._profile.mission_offset)
-
-    def expect_mission(self, waypoints: Sequence[Waypoint]) -> None:
-        """The vehicle holds this mission already: read MISSION_CURRENT against it."""
-        assert self._profile is not None
-        self._plan = plan_mission(self._profile, self.home, waypoints)
 
     def _mission_items(self, plan: MissionPlan) -> list[Any]:
         """MissionRaw items for ``plan`` (the pymavlink vehicle's items), item 0 current

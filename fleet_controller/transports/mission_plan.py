@@ -18,6 +18,7 @@ from fleet_controller.core.vehicle import Waypoint
 from fleet_controller.transports.mavlink.profiles import AutopilotProfile
 
 __all__ = [
+    "MissionLegs",
     "MissionPlan",
     "PlannedItem",
     "current_after_reached",
@@ -130,3 +131,28 @@ def current_after_reached(
     if nxt is None or (current is not None and nxt <= current):
         return None
     return nxt
+
+
+class MissionLegs:
+    """What both vehicle backends say of their mission's legs (a mixin: the backend keeps
+    ``_plan``, ``_mission_seq`` from MISSION_CURRENT, ``_profile`` and ``home``)."""
+
+    _plan: MissionPlan | None
+    _mission_seq: int | None
+    _profile: AutopilotProfile | None
+    home: tuple[float, float, float]
+
+    @property
+    def mission_index(self) -> int | None:
+        """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
+        was heard since the last upload (or the vehicle flies its home item)."""
+        if self._profile is None:
+            return None
+        return leg_index(self._plan, self._mission_seq, self._profile.mission_offset)
+
+    def expect_mission(self, waypoints: Sequence[Waypoint]) -> None:
+        """The vehicle holds this mission already (an earlier run uploaded it): read
+        MISSION_CURRENT against it."""
+        if self._profile is None:
+            raise RuntimeError("no HEARTBEAT yet: enter the vehicle first")
+        self._plan = plan_mission(self._profile, self.home, waypoints)

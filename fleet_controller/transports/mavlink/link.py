@@ -73,9 +73,9 @@ from fleet_controller.transports.mavlink.signing import (
     wall_ticks,
 )
 from fleet_controller.transports.mission_plan import (
+    MissionLegs,
     MissionPlan,
     current_after_reached,
-    leg_index,
     leg_seq,
     plan_mission,
 )
@@ -930,7 +930,7 @@ def _name(raw: Any) -> str:
     return str(raw).split("\x00", 1)[0]
 
 
-class MavlinkVehicle(TelemetryState):
+class MavlinkVehicle(MissionLegs, TelemetryState):
     """One vehicle on a :class:`MavlinkLink`, a :class:`~fleet_controller.core.vehicle.Vehicle`.
 
     Parameters
@@ -1733,18 +1733,6 @@ class MavlinkVehicle(TelemetryState):
             )
 
     # ------------------------------------------------------------------ missions
-
-    @property
-    def mission_index(self) -> int | None:
-        """The leg being flown (0-based, as uploaded), from MISSION_CURRENT; None if none
-        was heard since the last upload (or the vehicle flies its home item)."""
-        if self._profile is None:
-            return None
-        return leg_index(self._plan, self._mission_seq, self._profile.mission_offset)
-
-    def expect_mission(self, waypoints: Sequence[Waypoint]) -> None:
-        """The vehicle holds this mission already: read MISSION_CURRENT against it."""
-        self._plan = plan_mission(self.profile, self.home, waypoints)
 
     def _mission_items(self, plan: MissionPlan) -> list[Any]:
         """MISSION_ITEM_INT messages for ``plan``."""
