@@ -23,6 +23,7 @@ import pytest
 
 from fleet_controller.core.config import SimConfig
 from fleet_controller.core.metrics import METRIC_KEYS
+from fleet_controller.core.vehicle import FLIGHT_RATES_HZ
 from fleet_controller.runtime.live import LiveConfig, run_live
 from fleet_controller.sim import run_trial
 
@@ -233,7 +234,9 @@ async def test_geojson_export_of_a_run(tmp_path) -> None:
         lon, lat = c["geometry"]["coordinates"]
         (t,) = [f for f in tracks if f["properties"]["uav_id"] == c["properties"]["uav_id"]]
         near = min(ground_distance_m(lat, lon, y, x) for x, y in t["geometry"]["coordinates"])
-        assert near < 60.0, near
+        # a mission turns at the customer without stopping: the track's samples (20 Hz
+        # wall at 200x, one per 10 sim s) pass within a sample's flight of it
+        assert near < sim.energy.speed_m_s * 200.0 / FLIGHT_RATES_HZ[1], near
     (tmp_path / "file").write_text("")
     with pytest.raises(ValueError, match="--geojson"):  # under a file: not a directory
         GeoJsonExport(tmp_path / "file" / "x.geojson")

@@ -502,12 +502,20 @@ class AgentService:
     # -- missions --------------------------------------------------------------------
 
     async def _report(self, order_id: int, outcome: str, t: float, reason: str = "") -> None:
+        outcome_known = outcome in ("delivered", "aborted")
+        if outcome_known:
+            # on record before the FC hears it: killed in between, the agent reports it
+            # again when it resumes (the FC takes one report per allocation) rather than
+            # resume a flight whose outcome the FC already acted on (an abort re-queued
+            # and delivered by another UAV while this vehicle flew on and delivered too)
+            self._reported = False
+            self._write_journal()
         await self.bus.publish(
             DeliveryReport(
                 order_id=order_id, uav_id=self.uav_id, outcome=outcome, time_s=t, reason=reason
             )
         )
-        if outcome in ("delivered", "aborted"):
+        if outcome_known:
             self._reported = True
             self._write_journal()
         else:  # released, returned, lost: the mission is over
