@@ -147,3 +147,32 @@ def test_export_policies_and_start_from_them(tmp_path) -> None:
         Simulation(SimConfig(weeks=DAY, policies=str(bad)))
     with pytest.raises(ValueError, match="has 25 UAVs, uavs=3"):
         Simulation(SimConfig(weeks=DAY, uavs=3, policies=str(path)))
+
+
+@pytest.mark.parametrize(
+    ("strategy", "preset"),
+    [("least-confident", "paper"), ("most-confident", "authors"), ("threshold-60", "paper"),
+     ("reservation", "paper"), ("oracle", "authors")],
+)  # fmt: skip
+def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(strategy, preset) -> None:
+    """The queue in queue order and each order's earliest start over the waiting UAVs, as
+    the slot search reads them, stay what they are by definition at every step."""
+    cfg = SimConfig.from_mapping(
+        {"strategy": strategy, "seed": 3, "weeks": 0.5, "tau_min": 6.0, "uavs": 10},
+        preset=preset,
+    )
+    sim = Simulation(cfg)
+    checked = 0
+    for stop in np.linspace(0.01, 0.5, 40) * 7 * 24 * 3600:
+        sim.advance(stop)
+        ids = sim.fc.queue.ids()
+        n = len(ids)
+        assert sim._qids[:n].tolist() == ids
+        general = [i for i in sim._wait if i not in sim._uniform]
+        assert sim._n_general == len(general)
+        assert sorted(sim._uniform) == [i for i in sim._wait if i in sim._uniform]
+        for q, oid in enumerate(ids):
+            want = min((sim._ea[i, oid] for i in general), default=np.inf)
+            assert sim._qa[q] == want
+        checked += n
+    assert checked > 100

@@ -75,6 +75,14 @@ class OrderQueue:
         i = bisect_left(self._ids, self._cursor)
         return 0 if i >= len(self._ids) else i
 
+    def position(self, order_id: int) -> int:
+        """Index of ``order_id`` in :meth:`ids` (where it would go if it is not queued)."""
+        return bisect_left(self._ids, order_id)
+
+    def next_position(self) -> int:
+        """Index in :meth:`ids` of the order advertised next (0 for an empty queue)."""
+        return self._next_index()
+
     def peek(self) -> int | None:
         """The order advertised next, or ``None`` if the queue is empty."""
         if not self._ids:

@@ -14,6 +14,14 @@ The simulator drives the sans-I/O core (:class:`~fleet_controller.core.fc.Fulfil
   for each order. The simulator jumps straight to the first slot where somebody bids and
   moves the round-robin cursor over the skipped slots in O(1).
 
+The slot search reads an index kept up to date as things change, not the UAVs' windows:
+for each queued order, in queue order, the earliest time a waiting UAV is inside a window
+of it that stays open (``_qa``; windows that close again, which only a policy that
+prefers low SoC has, are listed apart). A UAV that lands lowers these at most; one that
+leaves makes the index recompute only the orders it was the earliest for; a threshold's
+window is the same for every task and counts once, not once per order. The first
+candidate slot is cached until the queue, the waiting UAVs or their windows change.
+
 ``Simulation(config, skip_idle=False)`` is the plain reference: it visits every slot and
 asks every UAV at the FC, as a 2-s tick loop would. Both modes produce identical event
 logs (a test checks this), and candidate slots found by the fast path are always confirmed
@@ -25,6 +33,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,7 +48,7 @@ from fleet_controller.core.fc import FulfilmentCentre
 from fleet_controller.core.messages import Bid, BidKind
 from fleet_controller.core.metrics import n_weeks, summarize
 from fleet_controller.core.orders import Order
-from fleet_controller.core.policy import LinearSvmPolicy
+from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
 from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule, streams
 from fleet_controller.sim.artefacts import FleetPolicies
 
@@ -168,14 +177,34 @@ class Simulation:
         self._flight: list[tuple[Any, ...] | None] = [None] * n
         self._heap: list[tuple[float, int, int, int]] = []
         self._token = [0] * n
-        # Bid windows in time, per order and UAV (order-major so that the look-ahead
-        # gathers contiguous rows); only the rows of waiting UAVs (_wmask) are current.
-        self._ta = np.full((self._n_orders, n), np.inf)
-        self._tb = np.full((self._n_orders, n), -np.inf)
+        self._arrival_s = [o.arrival_s for o in self._orders]
+        # Bid windows [ta, tb] in time, per UAV and order; only the rows of waiting UAVs are
+        # current. ``_ea`` is the start of each window that stays open (``tb`` is +inf, the
+        # usual case: charging only brings a UAV closer to bidding), +inf for the others; a
+        # waiting UAV's windows that close again are listed in ``_closing``. A UAV whose
+        # window is the same for every task (a threshold) is "uniform": its start is in
+        # ``_uniform`` while it waits, and it has no ``_ea`` row.
+        self._ta = np.full((n, self._n_orders), np.inf)
+        self._tb = np.full((n, self._n_orders), -np.inf)
+        self._ea = np.full((n, self._n_orders), np.inf)
+        self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
+        self._uniform: dict[int, float] = {}
         self._win_end = [0] * n  # windows of UAV i are valid for order ids < _win_end[i]
-        self._wait: list[int] = list(range(n))  # UAVs in WAIT, by id
-        self._wmask = np.ones(n, dtype=bool)  # the same as a mask
+        self._win_low = 0  # <= _win_end[i] of every waiting UAV
+        self._wait: list[int] = []  # UAVs in WAIT, by id (all of them, from _start)
+        self._wmask = np.zeros(n, dtype=bool)  # the same as a mask
+        # -inf for the waiting UAVs that are not uniform, +inf for the others; how many
+        self._wfloor = np.full(n, np.inf)
+        self._n_general = 0
         self._offsets = np.arange(self._n_orders + 1) * self._period
+        self._steps = np.arange(self._n_orders + 1, dtype=float)
+        # The queue's order ids in queue order, and for each the earliest time a waiting UAV
+        # is in an open window for it (min of _ea over the waiting UAVs): the slot search
+        # reads only these. _hit caches the first candidate slot (None: not known).
+        self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
+        self._qa = np.zeros(self._n_orders + 1)
+        self._out: set[int] = set()  # orders awarded and not delivered nor queued again
+        self._hit: float | None = None
         self._next_tick = 0
         self._next_order = 0
         # Every UAV's linear policy in rows, and its charge (soc0, t0) as arrays, for the bid
@@ -244,13 +273,19 @@ class Simulation:
         """
         s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
         head = 100.0 - s0
-        lo_w, hi_w = lo - _SOC_EPS, hi + _SOC_EPS
+        hi_w = hi + _SOC_EPS
         with np.errstate(divide="ignore", invalid="ignore"):
-            ta = t0 + tau * np.log(head / (100.0 - lo_w))
             tb = t0 + tau * np.log(head / (100.0 - hi_w))
-        ta = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
         tb = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, tb))
-        return ta, tb
+        return self._time_reaching(i, lo), tb
+
+    def _time_reaching(self, i: int, lo: np.ndarray) -> np.ndarray:
+        """The lower ends of :meth:`_soc_window_to_time`'s windows alone."""
+        s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
+        lo_w = lo - _SOC_EPS
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta = t0 + tau * np.log((100.0 - s0) / (100.0 - lo_w))
+        return np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
 
     def _policy_window(self, agent: UavAgent, d: np.ndarray, m: np.ndarray, *, any_bid: bool):
         lo, hi = agent.policy.soc_window(d, m)
@@ -260,29 +295,68 @@ class Simulation:
         return self._obs_window_to_true(lo, hi)
 
     def _windows_for(self, i: int, ids: np.ndarray) -> None:
+        """Store UAV ``i``'s bid windows for orders ``ids``."""
+        if not ids.size:
+            return
         lo, hi = self._policy_window(self.agents[i], self._dist[ids], self._mass[ids], any_bid=True)
-        self._ta[ids, i], self._tb[ids, i] = self._soc_window_to_time(i, lo, hi)
+        if hi.min() == np.inf:  # bids at any SoC above lo: every window stays open
+            ta = self._time_reaching(i, lo)
+            self._ta[i][ids] = ta
+            self._tb[i][ids] = np.inf
+            self._ea[i][ids] = ta
+            return
+        ta, tb = self._soc_window_to_time(i, lo, hi)
+        self._ta[i][ids] = ta
+        self._tb[i][ids] = tb
+        self._ea[i][ids] = np.where(tb == np.inf, ta, np.inf)
+        closing = np.flatnonzero(np.isfinite(tb) & (tb >= ta))
+        if closing.size:
+            self._closing.setdefault(i, []).extend(
+                zip(ids[closing].tolist(), ta[closing].tolist(), tb[closing].tolist(), strict=True)
+            )
 
-    def _refresh_windows(self, i: int) -> None:
+    def _refresh_windows(self, i: int) -> float | None:
         """Bid windows of UAV ``i`` (just landed or started) for every order it may see.
 
         That is every unfinished order (queued, or in flight and maybe re-queued later) and
         the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
+        A threshold's window does not depend on the task: then it is stored for every order
+        and its start returned (the UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
+        self._closing.pop(i, None)
+        agent = self.agents[i]
+        if isinstance(agent.policy, ThresholdPolicy):
+            one = np.ones(1)
+            lo, hi = self._policy_window(agent, one, one, any_bid=True)
+            ta, tb = self._soc_window_to_time(i, lo, hi)
+            if tb[0] == np.inf:
+                self._ta[i].fill(ta[0])
+                self._tb[i].fill(np.inf)
+                self._win_end[i] = sys.maxsize
+                return float(ta[0])
         end = min(self._n_orders, self._next_order + _CHUNK)
-        known = self.fc.queue.ids()
-        known += [a.attempt.order_id for a in self.agents if a.attempt is not None]
-        known += range(self._next_order, end)
-        self._windows_for(i, np.fromiter(known, dtype=np.intp, count=len(known)))
+        n = len(self.fc.queue)
+        parts = [self._qids[:n]]
+        if self._out:
+            parts.append(np.fromiter(self._out, dtype=np.intp, count=len(self._out)))
+        if end > self._next_order:
+            parts.append(np.arange(self._next_order, end))
+        self._windows_for(i, np.concatenate(parts))
         self._win_end[i] = end
+        return None
 
     def _on_arrival(self, k: int) -> None:
+        if k < self._win_low:
+            return
+        low = math.inf
         for i in self._wait:
             if self._win_end[i] <= k:
                 end = min(self._n_orders, k + _CHUNK)
                 self._windows_for(i, np.arange(self._win_end[i], end))
                 self._win_end[i] = end
+            low = min(low, self._win_end[i])
+        self._win_low = low
 
     # -- event queue ---------------------------------------------------------------------
 
@@ -302,12 +376,123 @@ class Simulation:
 
     # -- the slot search (the fast path) -------------------------------------------------
 
-    def _set_waiting(self, i: int, waiting: bool) -> None:
-        if waiting:
-            bisect.insort(self._wait, i)
+    def _join(self, i: int) -> None:
+        """UAV ``i`` waits at the FC from now on (landed, started, or released an order)."""
+        uniform = self._refresh_windows(i)
+        if uniform is not None:
+            self._uniform[i] = uniform
         else:
-            self._wait.remove(i)
-        self._wmask[i] = waiting
+            n = len(self.fc.queue)
+            if n:
+                qa = self._qa[:n]
+                np.minimum(qa, self._ea[i][self._qids[:n]], out=qa)
+            self._wfloor[i] = -np.inf
+            self._n_general += 1
+        bisect.insort(self._wait, i)
+        self._wmask[i] = True
+        self._win_low = min(self._win_low, self._win_end[i])
+        self._hit = None
+
+    def _leave(self, i: int) -> None:
+        """UAV ``i`` stops waiting (it won a task): the queue's earliest starts without it."""
+        self._wait.remove(i)
+        self._wmask[i] = False
+        self._closing.pop(i, None)
+        self._hit = None
+        if self._uniform.pop(i, None) is not None:
+            return
+        self._wfloor[i] = np.inf
+        self._n_general -= 1
+        n = len(self.fc.queue)
+        if n:
+            qa = self._qa[:n]
+            qids = self._qids[:n]
+            redo = np.flatnonzero((self._ea[i][qids] == qa) & (qa < np.inf))
+            if not redo.size:
+                return
+            if self._n_general:
+                rows = np.flatnonzero(self._wfloor < 0.0)  # the other waiting UAVs
+                qa[redo] = self._ea[rows[:, None], qids[redo]].min(axis=0)
+            else:
+                qa[redo] = np.inf
+
+    def _queued(self, oid: int) -> None:
+        """``oid`` just joined the FC's queue (arrived, or back): index it."""
+        queue = self.fc.queue
+        q = queue.position(oid)
+        n = len(queue)
+        if n > self._qids.size:
+            self._qids = np.concatenate((self._qids, np.zeros(n, dtype=np.intp)))
+            self._qa = np.concatenate((self._qa, np.zeros(n)))
+        if q < n - 1:
+            self._qids[q + 1 : n] = self._qids[q : n - 1]
+            self._qa[q + 1 : n] = self._qa[q : n - 1]
+        self._qids[q] = oid
+        general = self._n_general
+        self._qa[q] = np.maximum(self._ea[:, oid], self._wfloor).min() if general else np.inf
+        # An order appended at the end of the queue is advertised only after the wrap: a
+        # candidate slot found before it stays the first one.
+        if self._hit is not None and not (
+            q == n - 1 and self._hit - self._next_tick < n - 1 - queue.next_position()
+        ):
+            self._hit = None
+
+    def _dequeued(self, q: int) -> None:
+        """The order at position ``q`` of the queue just left it."""
+        n = len(self.fc.queue)
+        self._qids[q:n] = self._qids[q + 1 : n + 1]
+        self._qa[q:n] = self._qa[q + 1 : n + 1]
+        self._hit = None
+
+    def _requeue(self, oid: int, t: float, **kw: Any) -> None:
+        self._out.discard(oid)
+        queue = self.fc.queue
+        before = len(queue)
+        self.fc.requeue(oid, t, **kw)
+        if len(queue) > before:
+            self._queued(oid)
+
+    def _first_candidate(self, k0: int, n: int) -> float:
+        """The first slot from ``k0`` at which a waiting UAV may bid for the order advertised
+        then, as long as nothing changes (``inf``: none)."""
+        period = self._period
+        p0 = self.fc.queue.next_position()
+        best: float = math.inf
+        if self._uniform:  # a threshold bids for whatever is advertised
+            start = min(self._uniform.values())
+            if start <= k0 * period:
+                return k0
+            if start < math.inf:
+                best = math.ceil(start / period)
+        if self._n_general:
+            qa = self._qa[:n]
+            if p0:  # in the order of advertisement from slot k0
+                qa = np.concatenate((qa[p0:], qa[:p0]))
+            late = qa - (k0 * period + self._offsets[:n])
+            hits = late <= 0.0
+            j = int(hits.argmax())
+            if hits[j]:  # in the first round of the queue
+                best = min(best, k0 + j)
+            else:  # at the order's first advertisement after its earliest start
+                first = float((self._steps[:n] + n * np.ceil(late / (n * period))).min())
+                if first < math.inf:
+                    best = min(best, k0 + int(first))
+        return self._closing_first(k0, n, p0, best) if self._closing else best
+
+    def _closing_first(self, k0: int, n: int, p0: int, best: float) -> float:
+        """:meth:`_first_candidate` with the windows that close again (rare)."""
+        period = self._period
+        queue = self.fc.queue
+        for windows in self._closing.values():
+            for oid, ta, tb in windows:
+                if oid in queue:
+                    j = (queue.position(oid) - p0) % n
+                    t = (k0 + j) * period
+                    if t < ta:
+                        j += n * math.ceil((ta - t) / (n * period))
+                    if k0 + j < best and (k0 + j) * period <= tb:
+                        best = k0 + j
+        return best
 
     def _next_bid_slot(self, t_event: float) -> int | None:
         """First slot before ``t_event`` where somebody may bid; skips the others.
@@ -328,30 +513,14 @@ class Simulation:
             return None
         if not self.skip_idle:
             return k0
-        seg_len = min(n, m)
-        seg = np.fromiter(self.fc.queue.upcoming(seg_len), dtype=np.intp, count=seg_len)
-        ta = self._ta[seg]
-        tb = self._tb[seg]
-        times = (k0 * period + self._offsets[:seg_len])[:, None]
-        hits = ((ta <= times) & (times <= tb) & self._wmask).any(axis=1)
-        j = int(hits.argmax())
-        if hits[j]:
-            self.fc.skip(j)
-            self._next_tick = k0 + j
-            return k0 + j
-        if m > n:  # whole cycles of the queue remain before the event
-            r = np.arange(n)[:, None]
-            t_k0 = k0 * period
-            with np.errstate(invalid="ignore"):
-                earliest = np.maximum(np.ceil((ta - t_k0) / period), n)
-                delta = r + n * np.ceil((earliest - r) / n)
-                ok = np.isfinite(delta) & (t_k0 + delta * period <= tb) & self._wmask
-            if ok.any():
-                dmin = int(delta[ok].min())
-                if dmin < m:
-                    self.fc.skip(dmin)
-                    self._next_tick = k0 + dmin
-                    return k0 + dmin
+        hit = self._hit
+        if hit is None:
+            hit = self._hit = self._first_candidate(k0, n)
+        if hit < k_end:
+            k = int(hit)
+            self.fc.skip(k - k0)
+            self._next_tick = k
+            return k
         self.fc.skip(m)
         self._next_tick = k_end
         return None
@@ -361,12 +530,13 @@ class Simulation:
     def _auction(self, k: int) -> None:
         t = k * self._period
         self._next_tick = k + 1
+        self._hit = None
         waiting = self._wait
         task = self.fc.announce(t, len(waiting))
         if task is None:
             return
         if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
-            ta, tb = self._ta[task.order_id], self._tb[task.order_id]
+            ta, tb = self._ta[:, task.order_id].tolist(), self._tb[:, task.order_id].tolist()
             waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
         bids: list[Bid] = []
         socs: dict[int, float] = {}
@@ -379,12 +549,15 @@ class Simulation:
         award = self.fc.resolve(task, bids)
         if award is None:
             return
+        self._dequeued(self.fc.queue.position(award.order_id))
+        self._out.add(award.order_id)
         self.auctions += 1
         w = award.uav_id
         winner = next(b for b in bids if b.uav_id == w)
         agent = self.agents[w]
-        self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
-        self._set_waiting(w, False)
+        if self.record_events:
+            self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
+        self._leave(w)
         if award.kind == BidKind.RESERVATION.value:
             agent.won(award, socs[w], t, wait_s=winner.value)
             self._schedule_reservation_check(w, t)
@@ -451,7 +624,13 @@ class Simulation:
         if kind == "delivered":
             _, soc, dist, payload = ev
             a = agent.delivered(t)
-            self.fc.delivered(a.order_id, t, i)
+            if a.order_id in self.fc.queue:  # back in the queue meanwhile (not here)
+                q = self.fc.queue.position(a.order_id)
+                self.fc.delivered(a.order_id, t, i)
+                self._dequeued(q)
+            else:
+                self.fc.delivered(a.order_id, t, i)
+            self._out.discard(a.order_id)
             self.delivery_times_s.append(t - float(self._arrival[a.order_id]))
             self._log(t, "delivered", i, a.order_id, None)
             self._leg_home(i, t, soc, dist, payload)
@@ -468,15 +647,14 @@ class Simulation:
             self._t0[i] = t
             self._log(t, "landed", i, requeue, round(ev[1], 9))
             if requeue is not None:
-                self.fc.requeue(requeue, t)
-            self._refresh_windows(i)
-            self._set_waiting(i, True)
+                self._requeue(requeue, t)
+            self._join(i)
         elif kind == "lost":
             order = agent.lost(t)
             self.lost += 1
             self._log(t, "lost", i, order, None)
             if order is not None:  # the FC sends a replacement parcel later
-                self.fc.requeue(order, t, reason="lost")
+                self._requeue(order, t, reason="lost")
         elif kind == "prepare":
             soc = self._observe(self._soc_at_fc(i, t))
             assert agent.attempt is not None
@@ -486,9 +664,8 @@ class Simulation:
                 self._take_off(i, t)
             elif outcome == "release":  # the order goes back to the queue
                 self._log(t, "released", i, oid, None)
-                self.fc.requeue(oid, t, reason="released")
-                self._refresh_windows(i)
-                self._set_waiting(i, True)
+                self._requeue(oid, t, reason="released")
+                self._join(i)
             else:
                 self._schedule(i, t + self._period, "prepare", prio=_P_PREPARE)
 
@@ -538,8 +715,8 @@ class Simulation:
         cfg = self.cfg
         if cfg.accuracy_samples:
             self._accuracy_setup()
-        for i in range(cfg.uavs):
-            self._refresh_windows(i)
+        for i in range(cfg.uavs):  # every UAV waits, the queue is empty
+            self._join(i)
         horizon = cfg.horizon_s
         self._week_ends = [k * WEEK_S for k in range(1, n_weeks(horizon)) if k * WEEK_S < horizon]
 
@@ -554,10 +731,10 @@ class Simulation:
         self._start()
         horizon = self.cfg.horizon_s
         week_ends = self._week_ends
-        arrivals = self._arrival
+        arrivals = self._arrival_s
         while True:
             k = self._next_order
-            t_arr = float(arrivals[k]) if k < self._n_orders else math.inf
+            t_arr = arrivals[k] if k < self._n_orders else math.inf
             t_uav, prio, i = self._peek_uav_event()
             t_week = week_ends[self._wk] if self._wk < len(week_ends) else math.inf
             t_evt = min(t_arr, t_uav, t_week, horizon)
@@ -570,6 +747,7 @@ class Simulation:
             if t_arr == t_evt:
                 self._on_arrival(k)
                 self.fc.add_order(self._orders[k])
+                self._queued(k)
                 self._log(t_arr, "order", -1, k, None)
                 self._next_order += 1
             elif t_uav == t_evt and prio < _P_WEEK:
@@ -590,7 +768,7 @@ class Simulation:
     # -- orders fed one by one (a region's auction, fleet_controller.sim.region) -----------
 
     def _grow(self, need: int) -> None:
-        cap = self._ta.shape[0]
+        cap = self._ta.shape[1]
         if need <= cap:
             return
         new = max(need, 2 * cap, 64)
@@ -604,9 +782,17 @@ class Simulation:
         self._dist = grown(self._dist, 0.0)
         self._mass = grown(self._mass, 0.0)
         self._bearing = grown(self._bearing, 0.0)
-        self._ta = grown(self._ta, math.inf)  # (orders, UAVs): rows grow, columns stay
-        self._tb = grown(self._tb, -math.inf)
+
+        def wider(a: np.ndarray, fill: float) -> np.ndarray:
+            out = np.full((a.shape[0], new), fill)
+            out[:, : a.shape[1]] = a
+            return out
+
+        self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
+        self._tb = wider(self._tb, -math.inf)
+        self._ea = wider(self._ea, math.inf)
         self._offsets = np.arange(new + 1) * self._period
+        self._steps = np.arange(new + 1, dtype=float)
 
     def _line(self, i: int) -> None:
         """UAV ``i``'s linear policy as a row of :attr:`_lines` (after it learned)."""
@@ -727,12 +913,16 @@ class Simulation:
                 bearing_deg=float(bearing_deg),
             )
         )
+        self._arrival_s.append(float(arrival_s))
         self._n_orders = k + 1
         ta, tb = (
             windows if windows is not None else self.order_windows(arrival_s, distance_m, mass_kg)
         )
-        self._ta[k] = ta
-        self._tb[k] = tb
+        self._ta[:, k] = ta
+        self._tb[:, k] = tb
+        self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
+        for i in np.flatnonzero(np.isfinite(tb) & (tb >= ta) & self._wmask).tolist():
+            self._closing.setdefault(i, []).append((k, float(ta[i]), float(tb[i])))
         for i in self._wait:
             if self._win_end[i] == k:
                 self._win_end[i] = k + 1
