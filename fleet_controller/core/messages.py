@@ -236,6 +236,29 @@ class TaskAnnouncement(Message):
     time_s: float = 0.0
 
     def __post_init__(self) -> None:
+        t, o, d, m, b, s = (
+            self.task_id,
+            self.order_id,
+            self.distance_m,
+            self.mass_kg,
+            self.bearing_deg,
+            self.time_s,
+        )
+        if (  # the common case, checked at once (the simulator announces many tasks)
+            type(t) is int
+            and type(o) is int
+            and 0 <= t <= MAX_ID
+            and 0 <= o <= MAX_ID
+            and type(d) is float
+            and 0.0 <= d <= MAX_DISTANCE_M
+            and type(m) is float
+            and 0.0 <= m <= MAX_MASS_KG
+            and type(b) is float
+            and -360.0 <= b <= 360.0
+            and type(s) is float
+            and -MAX_TIME_S <= s <= MAX_TIME_S
+        ):
+            return
         _id(self, "task_id")
         _id(self, "order_id")
         _num(self, "distance_m", 0.0, MAX_DISTANCE_M)
@@ -291,6 +314,30 @@ class Award(Message):
     bearing_deg: float = 0.0
 
     def __post_init__(self) -> None:
+        t, o, u, d, m, b = (
+            self.task_id,
+            self.order_id,
+            self.uav_id,
+            self.distance_m,
+            self.mass_kg,
+            self.bearing_deg,
+        )
+        if (  # the common case, checked at once
+            type(t) is int
+            and type(o) is int
+            and type(u) is int
+            and 0 <= t <= MAX_ID
+            and 0 <= o <= MAX_ID
+            and 0 <= u <= MAX_ID
+            and type(self.kind) is AwardKind
+            and type(d) is float
+            and 0.0 <= d <= MAX_DISTANCE_M
+            and type(m) is float
+            and 0.0 <= m <= MAX_MASS_KG
+            and type(b) is float
+            and -360.0 <= b <= 360.0
+        ):
+            return
         _id(self, "task_id")
         _id(self, "order_id")
         _id(self, "uav_id")

@@ -31,6 +31,20 @@ class Order:
     bearing_deg: float = 0.0
 
     def __post_init__(self) -> None:
+        a, d, m, b = self.arrival_s, self.distance_m, self.mass_kg, self.bearing_deg
+        if (  # the common case, checked at once (a trial makes thousands of orders)
+            type(self.order_id) is int
+            and 0 <= self.order_id <= 2**63 - 1
+            and type(a) is float
+            and 0.0 <= a <= 1e12
+            and type(d) is float
+            and 0.0 < d <= 1e9
+            and type(m) is float
+            and 0.0 <= m <= 1e6
+            and type(b) is float
+            and -1e6 <= b <= 1e6
+        ):
+            return
         check_int("order_id", self.order_id, hi=2**63 - 1)
         check_number("arrival_s", self.arrival_s, lo=0.0, hi=1e12)
         check_number("distance_m", self.distance_m, lo=0.0, lo_open=True, hi=1e9)

@@ -381,17 +381,24 @@ class Simulation:
         uniform = self._refresh_windows(i)
         if uniform is not None:
             self._uniform[i] = uniform
+            if self._hit is not None:
+                self._hit = min(self._hit, self._uniform_first(self._next_tick, uniform))
         else:
             n = len(self.fc.queue)
             if n:
                 qa = self._qa[:n]
-                np.minimum(qa, self._ea[i][self._qids[:n]], out=qa)
+                ea = self._ea[i][self._qids[:n]]
+                sooner = ea < qa
+                if sooner.any():  # rare: a UAV that lands has less charge than those waiting
+                    qa[sooner] = ea[sooner]
+                    self._hit = None
+            if i in self._closing:
+                self._hit = None
             self._wfloor[i] = -np.inf
             self._n_general += 1
         bisect.insort(self._wait, i)
         self._wmask[i] = True
         self._win_low = min(self._win_low, self._win_end[i])
-        self._hit = None
 
     def _leave(self, i: int) -> None:
         """UAV ``i`` stops waiting (it won a task): the queue's earliest starts without it."""
@@ -459,11 +466,9 @@ class Simulation:
         p0 = self.fc.queue.next_position()
         best: float = math.inf
         if self._uniform:  # a threshold bids for whatever is advertised
-            start = min(self._uniform.values())
-            if start <= k0 * period:
+            best = self._uniform_first(k0, min(self._uniform.values()))
+            if best == k0:
                 return k0
-            if start < math.inf:
-                best = math.ceil(start / period)
         if self._n_general:
             qa = self._qa[:n]
             if p0:  # in the order of advertisement from slot k0
@@ -478,6 +483,12 @@ class Simulation:
                 if first < math.inf:
                     best = min(best, k0 + int(first))
         return self._closing_first(k0, n, p0, best) if self._closing else best
+
+    def _uniform_first(self, k0: int, start: float) -> float:
+        """The first slot from ``k0`` at or after ``start``."""
+        if start <= k0 * self._period:
+            return k0
+        return math.ceil(start / self._period) if start < math.inf else math.inf
 
     def _closing_first(self, k0: int, n: int, p0: int, best: float) -> float:
         """:meth:`_first_candidate` with the windows that close again (rare)."""
