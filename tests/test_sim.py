@@ -158,11 +158,12 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(strategy, 
     """The queue in queue order and each order's earliest start over the waiting UAVs, as
     the slot search reads them, stay what they are by definition at every step."""
     cfg = SimConfig.from_mapping(
-        {"strategy": strategy, "seed": 3, "weeks": 0.5, "tau_min": 6.0, "uavs": 10},
+        {"strategy": strategy, "seed": 3, "weeks": 0.5, "tau_min": 15.0, "uavs": 25},
         preset=preset,
     )
     sim = Simulation(cfg)
     checked = 0
+    closers: set[int] = set()
     for stop in np.linspace(0.01, 0.5, 40) * 7 * 24 * 3600:
         sim.advance(stop)
         ids = sim.fc.queue.ids()
@@ -174,5 +175,12 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(strategy, 
         for q, oid in enumerate(ids):
             want = min((sim._ea[i, oid] for i in general), default=np.inf)
             assert sim._qa[q] == want
+            # windows open now that close later: every one is seen through _closers
+            ends = [sim._tb[i, oid] for i in general if sim._ta[i, oid] == -np.inf]
+            want = max((e for e in ends if np.isfinite(e)), default=-np.inf)
+            assert max((sim._eb[i, oid] for i in sim._closers), default=-np.inf) == want
+        assert sim._closers <= set(general)
+        closers |= sim._closers
         checked += n
     assert checked > 100
+    assert closers or strategy != "most-confident"

@@ -78,6 +78,8 @@ _BELOW_FULL = math.nextafter(100.0, 0.0)
 #: Bid windows are computed ahead for this many future orders.
 _CHUNK = 256
 
+_NO_EVENT = (math.inf, 0, -1, 0)
+
 
 @dataclass(slots=True)
 class SimResult:
@@ -180,13 +182,19 @@ class Simulation:
         self._arrival_s = [o.arrival_s for o in self._orders]
         # Bid windows [ta, tb] in time, per UAV and order; only the rows of waiting UAVs are
         # current. ``_ea`` is the start of each window that stays open (``tb`` is +inf, the
-        # usual case: charging only brings a UAV closer to bidding), +inf for the others; a
-        # waiting UAV's windows that close again are listed in ``_closing``. A UAV whose
-        # window is the same for every task (a threshold) is "uniform": its start is in
-        # ``_uniform`` while it waits, and it has no ``_ea`` row.
+        # usual case: charging only brings a UAV closer to bidding), +inf for the others.
+        # ``_eb`` is the end of each window open from the start (``ta`` is -inf) that closes
+        # (a policy that prefers low SoC), -inf for the others; ``_closers`` are the waiting
+        # UAVs with such windows. The other windows that close again (none of the policies
+        # here has them) are listed in ``_closing``. A UAV whose window is the same for
+        # every task (a threshold) is "uniform": its start is in ``_uniform`` while it
+        # waits, and it has no ``_ea`` row.
         self._ta = np.full((n, self._n_orders), np.inf)
         self._tb = np.full((n, self._n_orders), -np.inf)
         self._ea = np.full((n, self._n_orders), np.inf)
+        self._eb = np.full((n, self._n_orders), -np.inf)
+        self._eb_used: set[int] = set()  # UAVs whose _eb row may hold finite values
+        self._closers: set[int] = set()
         self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
         self._uniform: dict[int, float] = {}
         self._win_end = [0] * n  # windows of UAV i are valid for order ids < _win_end[i]
@@ -204,6 +212,8 @@ class Simulation:
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
+        # (distance, mass) of every order scaled by a learned policy's (mean, scale)
+        self._scaled: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._hit: float | None = None
         self._next_tick = 0
         self._next_order = 0
@@ -280,12 +290,49 @@ class Simulation:
         return self._time_reaching(i, lo), tb
 
     def _time_reaching(self, i: int, lo: np.ndarray) -> np.ndarray:
-        """The lower ends of :meth:`_soc_window_to_time`'s windows alone."""
+        """The lower ends of :meth:`_soc_window_to_time`'s windows alone (the same values,
+        computed in place)."""
         s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
         lo_w = lo - _SOC_EPS
+        ta = 100.0 - lo_w
         with np.errstate(divide="ignore", invalid="ignore"):
-            ta = t0 + tau * np.log((100.0 - s0) / (100.0 - lo_w))
-        return np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
+            np.divide(100.0 - s0, ta, out=ta)
+            np.log(ta, out=ta)
+        ta *= tau
+        ta += t0
+        np.putmask(ta, lo >= 100.0, np.inf)
+        np.putmask(ta, lo_w <= s0, -np.inf)
+        return ta
+
+    def _rising_lo(self, agent: UavAgent, ids: np.ndarray) -> np.ndarray | None:
+        """The lower ends (true SoC) of the windows of a learned policy whose score rises
+        with SoC, which are ``[lo, inf)``: :meth:`_policy_window`'s values, from features
+        scaled once per trial. ``None`` for other policies."""
+        pol = agent.policy
+        if not isinstance(pol, LinearSvmPolicy):
+            return None
+        w0, w1, w2 = pol.coef_
+        if not w2 > 0:
+            return None
+        (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
+        scaled = self._scaled.get((mu0, sg0, mu1, sg1))
+        if scaled is None:
+            scaled = (self._dist - mu0) / sg0, (self._mass - mu1) / sg1
+            self._scaled[(mu0, sg0, mu1, sg1)] = scaled
+        a = scaled[0][ids] * w0
+        a += scaled[1][ids] * w1
+        a += pol.intercept_
+        lo = mu2 - a * sg2 / w2  # LinearSvmPolicy.soc_window
+        if agent.reservations:
+            np.putmask(lo, lo < 100.0, -np.inf)
+        q = self._q
+        if q > 0:  # _obs_window_to_true
+            lo /= q
+            lo -= 1e-9
+            np.ceil(lo, out=lo)
+            lo -= 0.5
+            lo *= q
+        return lo
 
     def _policy_window(self, agent: UavAgent, d: np.ndarray, m: np.ndarray, *, any_bid: bool):
         lo, hi = agent.policy.soc_window(d, m)
@@ -298,21 +345,38 @@ class Simulation:
         """Store UAV ``i``'s bid windows for orders ``ids``."""
         if not ids.size:
             return
-        lo, hi = self._policy_window(self.agents[i], self._dist[ids], self._mass[ids], any_bid=True)
-        if hi.min() == np.inf:  # bids at any SoC above lo: every window stays open
-            ta = self._time_reaching(i, lo)
-            self._ta[i][ids] = ta
-            self._tb[i][ids] = np.inf
-            self._ea[i][ids] = ta
-            return
+        lo = self._rising_lo(self.agents[i], ids)
+        if lo is None:
+            lo, hi = self._policy_window(
+                self.agents[i], self._dist[ids], self._mass[ids], any_bid=True
+            )
+            if hi.min() < np.inf:
+                self._closing_windows_for(i, ids, lo, hi)
+                return
+        # bids at any SoC above lo: every window stays open
+        ta = self._time_reaching(i, lo)
+        self._ta[i][ids] = ta
+        self._tb[i][ids] = np.inf
+        self._ea[i][ids] = ta
+        if i in self._eb_used:
+            self._eb[i][ids] = -np.inf
+
+    def _closing_windows_for(self, i: int, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
         ta, tb = self._soc_window_to_time(i, lo, hi)
         self._ta[i][ids] = ta
         self._tb[i][ids] = tb
         self._ea[i][ids] = np.where(tb == np.inf, ta, np.inf)
-        closing = np.flatnonzero(np.isfinite(tb) & (tb >= ta))
-        if closing.size:
+        closes = np.isfinite(tb)
+        now = closes & (ta == -np.inf)
+        if now.any():
+            self._eb_used.add(i)
+            self._closers.add(i)
+        if i in self._eb_used:
+            self._eb[i][ids] = np.where(now, tb, -np.inf)
+        later = (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0]
+        if later.size:
             self._closing.setdefault(i, []).extend(
-                zip(ids[closing].tolist(), ta[closing].tolist(), tb[closing].tolist(), strict=True)
+                zip(ids[later].tolist(), ta[later].tolist(), tb[later].tolist(), strict=True)
             )
 
     def _refresh_windows(self, i: int) -> float | None:
@@ -325,6 +389,7 @@ class Simulation:
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
         self._closing.pop(i, None)
+        self._closers.discard(i)
         agent = self.agents[i]
         if isinstance(agent.policy, ThresholdPolicy):
             one = np.ones(1)
@@ -365,15 +430,6 @@ class Simulation:
         self._flight[i] = (kind, *data)
         heapq.heappush(self._heap, (t, prio, i, self._token[i]))
 
-    def _peek_uav_event(self) -> tuple[float, int, int]:
-        heap = self._heap
-        while heap:
-            t, prio, i, tok = heap[0]
-            if tok == self._token[i]:
-                return t, prio, i
-            heapq.heappop(heap)
-        return math.inf, 0, -1
-
     # -- the slot search (the fast path) -------------------------------------------------
 
     def _join(self, i: int) -> None:
@@ -392,7 +448,7 @@ class Simulation:
                 if sooner.any():  # rare: a UAV that lands has less charge than those waiting
                     qa[sooner] = ea[sooner]
                     self._hit = None
-            if i in self._closing:
+            if i in self._closing or i in self._closers:
                 self._hit = None
             self._wfloor[i] = -np.inf
             self._n_general += 1
@@ -405,6 +461,7 @@ class Simulation:
         self._wait.remove(i)
         self._wmask[i] = False
         self._closing.pop(i, None)
+        self._closers.discard(i)
         self._hit = None
         if self._uniform.pop(i, None) is not None:
             return
@@ -414,12 +471,15 @@ class Simulation:
         if n:
             qa = self._qa[:n]
             qids = self._qids[:n]
-            redo = np.flatnonzero((self._ea[i][qids] == qa) & (qa < np.inf))
+            redo = self._ea[i][qids] == qa
+            redo &= qa < np.inf
+            redo = redo.nonzero()[0]
             if not redo.size:
                 return
-            if self._n_general:
-                rows = np.flatnonzero(self._wfloor < 0.0)  # the other waiting UAVs
-                qa[redo] = self._ea[rows[:, None], qids[redo]].min(axis=0)
+            if self._n_general:  # over the other waiting UAVs
+                starts = np.take(self._ea, qids[redo], axis=1)
+                np.maximum(starts, self._wfloor[:, None], out=starts)
+                qa[redo] = starts.min(axis=0)
             else:
                 qa[redo] = np.inf
 
@@ -473,8 +533,15 @@ class Simulation:
             qa = self._qa[:n]
             if p0:  # in the order of advertisement from slot k0
                 qa = np.concatenate((qa[p0:], qa[:p0]))
-            late = qa - (k0 * period + self._offsets[:n])
+            times = k0 * period + self._offsets[:n]
+            late = qa - times
             hits = late <= 0.0
+            if self._closers:  # or in a window that is still open then
+                qids = self._qids[:n]
+                ends = np.max([self._eb[i][qids] for i in self._closers], axis=0)
+                if p0:
+                    ends = np.concatenate((ends[p0:], ends[:p0]))
+                hits |= times <= ends
             j = int(hits.argmax())
             if hits[j]:  # in the first round of the queue
                 best = min(best, k0 + j)
@@ -551,8 +618,11 @@ class Simulation:
             waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
         bids: list[Bid] = []
         socs: dict[int, float] = {}
+        observe = self._observe if self._q > 0 else None
         for i in waiting:
-            soc = self._observe(self._soc_at_fc(i, t))
+            soc = self._soc_at_fc(i, t)
+            if observe is not None:
+                soc = observe(soc)
             socs[i] = soc
             bid = self.agents[i].consider(task, soc)
             if bid is not None:
@@ -743,13 +813,16 @@ class Simulation:
         horizon = self.cfg.horizon_s
         week_ends = self._week_ends
         arrivals = self._arrival_s
+        heap, token = self._heap, self._token
         while True:
             k = self._next_order
             t_arr = arrivals[k] if k < self._n_orders else math.inf
-            t_uav, prio, i = self._peek_uav_event()
+            while heap and heap[0][3] != token[heap[0][2]]:  # superseded
+                heapq.heappop(heap)
+            t_uav, prio, i, _ = heap[0] if heap else _NO_EVENT
             t_week = week_ends[self._wk] if self._wk < len(week_ends) else math.inf
             t_evt = min(t_arr, t_uav, t_week, horizon)
-            slot = self._next_bid_slot(min(t_evt, t_stop))
+            slot = self._next_bid_slot(t_evt if t_evt < t_stop else t_stop)
             if slot is not None:
                 self._auction(slot)
                 continue
@@ -799,9 +872,11 @@ class Simulation:
             out[:, : a.shape[1]] = a
             return out
 
+        self._scaled.clear()
         self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
         self._tb = wider(self._tb, -math.inf)
         self._ea = wider(self._ea, math.inf)
+        self._eb = wider(self._eb, -math.inf)
         self._offsets = np.arange(new + 1) * self._period
         self._steps = np.arange(new + 1, dtype=float)
 
@@ -915,6 +990,9 @@ class Simulation:
         self._dist[k] = distance_m
         self._mass[k] = mass_kg
         self._bearing[k] = bearing_deg
+        for (mu0, sg0, mu1, sg1), (dn, mn) in self._scaled.items():
+            dn[k] = (self._dist[k] - mu0) / sg0
+            mn[k] = (self._mass[k] - mu1) / sg1
         self._orders.append(
             Order(
                 order_id=k,
@@ -932,7 +1010,13 @@ class Simulation:
         self._ta[:, k] = ta
         self._tb[:, k] = tb
         self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
-        for i in np.flatnonzero(np.isfinite(tb) & (tb >= ta) & self._wmask).tolist():
+        closes = np.isfinite(tb) & self._wmask
+        now = closes & (ta == -np.inf)
+        self._eb[:, k] = np.where(now, tb, -np.inf)
+        for i in now.nonzero()[0].tolist():
+            self._eb_used.add(i)
+            self._closers.add(i)
+        for i in (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0].tolist():
             self._closing.setdefault(i, []).append((k, float(ta[i]), float(tb[i])))
         for i in self._wait:
             if self._win_end[i] == k:
