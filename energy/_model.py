@@ -103,6 +103,13 @@ def charging_time_s(
     0 when ``soc_to <= soc_from``; ``inf`` when ``soc_to >= 100 > soc_from`` (the charge
     curve approaches 100 % only asymptotically).
     """
+    if type(soc_from) is float and type(soc_to) is float:  # fast path for one UAV
+        if soc_to <= soc_from:
+            return 0.0
+        if soc_to >= 100.0:
+            return math.inf
+        # np.log, as for arrays (math.log may differ in the last bit)
+        return float(params.charge_time_constant_s * np.log((100.0 - soc_from) / (100.0 - soc_to)))
     a = np.asarray(soc_from, dtype=float)
     b = np.asarray(soc_to, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -374,11 +374,12 @@ class LinearSvmPolicy:
 
     def required_soc(self, distance_m: float, mass_kg: float) -> float | None:
         """The SoC ``s*`` with ``f(d, m, s*) = 0`` when ``f`` rises with SoC, else ``None``."""
-        w = self.coef_
+        mu, sg, w = self._mu, self._sigma, self._w
         if not w[2] > 0:
             return None
-        lo, _ = self.soc_window(np.array([distance_m]), np.array([mass_kg]))
-        return float(lo[0])
+        # soc_window's arithmetic, on one task
+        a = (distance_m - mu[0]) / sg[0] * w[0] + (mass_kg - mu[1]) / sg[1] * w[1] + self.intercept_
+        return float(mu[2] - a * sg[2] / w[2])
 
     # -- persistence -------------------------------------------------------------------------
 
