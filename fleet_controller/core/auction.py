@@ -31,10 +31,17 @@ def select_winner(bids: Sequence[Bid], rule: WinnerRule) -> Bid | None:
     UAV id in every case.
     """
     now = [b for b in bids if b.kind is BidKind.NOW]
-    if now:
+    if now:  # min/max by (value, -uav_id) / (value, uav_id), in one pass
+        best = now[0]
         if rule is WinnerRule.LEAST_CONFIDENT:
-            return min(now, key=lambda b: (b.value, -b.uav_id))
-        return max(now, key=lambda b: (b.value, b.uav_id))
+            for b in now:
+                if b.value < best.value or (b.value == best.value and b.uav_id > best.uav_id):
+                    best = b
+        else:
+            for b in now:
+                if b.value > best.value or (b.value == best.value and b.uav_id > best.uav_id):
+                    best = b
+        return best
     reservations = [b for b in bids if b.kind is BidKind.RESERVATION]
     if reservations:
         return min(reservations, key=lambda b: (b.value, -b.uav_id))

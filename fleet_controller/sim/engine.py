@@ -79,6 +79,7 @@ _BELOW_FULL = math.nextafter(100.0, 0.0)
 _CHUNK = 256
 
 _NO_EVENT = (math.inf, 0, -1, 0)
+_RESERVATION = BidKind.RESERVATION.value
 
 
 @dataclass(slots=True)
@@ -205,13 +206,15 @@ class Simulation:
         self._wfloor = np.full(n, np.inf)
         self._n_general = 0
         self._offsets = np.arange(self._n_orders + 1) * self._period
-        self._steps = np.arange(self._n_orders + 1, dtype=float)
         # The queue's order ids in queue order, and for each the earliest time a waiting UAV
         # is in an open window for it (min of _ea over the waiting UAVs): the slot search
         # reads only these. _hit caches the first candidate slot (None: not known).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
+        # Slots the FC cursor still has to skip: applied before the queue is next read or
+        # changed (skipping a then b slots of the same queue is skipping a + b).
+        self._skip_due = 0
         # (distance, mass) of every order scaled by a learned policy's (mean, scale)
         self._scaled: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._hit: float | None = None
@@ -304,6 +307,16 @@ class Simulation:
         np.putmask(ta, lo_w <= s0, -np.inf)
         return ta
 
+    def _time_reaching_one(self, i: int, lo: float) -> float:
+        """:meth:`_time_reaching` of one value."""
+        s0 = self._soc0[i]
+        lo_w = lo - _SOC_EPS
+        if lo_w <= s0:
+            return -math.inf
+        if lo >= 100.0:
+            return math.inf
+        return float(self._t0[i] + self._tau_c * np.log((100.0 - s0) / (100.0 - lo_w)))
+
     def _rising_lo(self, agent: UavAgent, ids: np.ndarray) -> np.ndarray | None:
         """The lower ends (true SoC) of the windows of a learned policy whose score rises
         with SoC, which are ``[lo, inf)``: :meth:`_policy_window`'s values, from features
@@ -311,7 +324,7 @@ class Simulation:
         pol = agent.policy
         if not isinstance(pol, LinearSvmPolicy):
             return None
-        w0, w1, w2 = pol.coef_
+        w0, w1, w2 = pol.coef_.tolist()
         if not w2 > 0:
             return None
         (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
@@ -391,15 +404,17 @@ class Simulation:
         self._closing.pop(i, None)
         self._closers.discard(i)
         agent = self.agents[i]
-        if isinstance(agent.policy, ThresholdPolicy):
-            one = np.ones(1)
-            lo, hi = self._policy_window(agent, one, one, any_bid=True)
-            ta, tb = self._soc_window_to_time(i, lo, hi)
-            if tb[0] == np.inf:
-                self._ta[i].fill(ta[0])
-                self._tb[i].fill(np.inf)
-                self._win_end[i] = sys.maxsize
-                return float(ta[0])
+        if isinstance(agent.policy, ThresholdPolicy):  # [threshold, inf) for every task
+            lo = agent.policy.threshold_percent
+            if agent.reservations and lo < 100.0:
+                lo = -math.inf
+            elif self._q > 0:  # _obs_window_to_true
+                lo = (math.ceil(lo / self._q - 1e-9) - 0.5) * self._q
+            start = self._time_reaching_one(i, lo)
+            self._ta[i].fill(start)
+            self._tb[i].fill(np.inf)
+            self._win_end[i] = sys.maxsize
+            return start
         end = min(self._n_orders, self._next_order + _CHUNK)
         n = len(self.fc.queue)
         parts = [self._qids[:n]]
@@ -511,8 +526,14 @@ class Simulation:
         self._qa[q:n] = self._qa[q + 1 : n + 1]
         self._hit = None
 
+    def _skip(self) -> None:
+        self.fc.skip(self._skip_due)
+        self._skip_due = 0
+
     def _requeue(self, oid: int, t: float, **kw: Any) -> None:
         self._out.discard(oid)
+        if self._skip_due:
+            self._skip()
         queue = self.fc.queue
         before = len(queue)
         self.fc.requeue(oid, t, **kw)
@@ -523,6 +544,8 @@ class Simulation:
         """The first slot from ``k0`` at which a waiting UAV may bid for the order advertised
         then, as long as nothing changes (``inf``: none)."""
         period = self._period
+        if self._skip_due:
+            self._skip()
         p0 = self.fc.queue.next_position()
         best: float = math.inf
         if self._uniform:  # a threshold bids for whatever is advertised
@@ -534,8 +557,7 @@ class Simulation:
             if p0:  # in the order of advertisement from slot k0
                 qa = np.concatenate((qa[p0:], qa[:p0]))
             times = k0 * period + self._offsets[:n]
-            late = qa - times
-            hits = late <= 0.0
+            hits = qa <= times
             if self._closers:  # or in a window that is still open then
                 qids = self._qids[:n]
                 ends = np.max([self._eb[i][qids] for i in self._closers], axis=0)
@@ -545,10 +567,16 @@ class Simulation:
             j = int(hits.argmax())
             if hits[j]:  # in the first round of the queue
                 best = min(best, k0 + j)
-            else:  # at the order's first advertisement after its earliest start
-                first = float((self._steps[:n] + n * np.ceil(late / (n * period))).min())
-                if first < math.inf:
-                    best = min(best, k0 + int(first))
+            else:  # later: the order at j is advertised again every n slots
+                late = qa - times
+                lead = float(late.min())
+                if lead < math.inf:  # the first round r in which some start has passed
+                    span = n * period
+                    r = math.ceil(lead / span)
+                    if lead > r * span:  # (the quotient was rounded down)
+                        r += 1
+                    j = int((late <= r * span).argmax())
+                    best = min(best, k0 + j + r * n)
         return self._closing_first(k0, n, p0, best) if self._closing else best
 
     def _uniform_first(self, k0: int, start: float) -> float:
@@ -596,10 +624,10 @@ class Simulation:
             hit = self._hit = self._first_candidate(k0, n)
         if hit < k_end:
             k = int(hit)
-            self.fc.skip(k - k0)
+            self._skip_due += k - k0
             self._next_tick = k
             return k
-        self.fc.skip(m)
+        self._skip_due += m
         self._next_tick = k_end
         return None
 
@@ -610,6 +638,8 @@ class Simulation:
         self._next_tick = k + 1
         self._hit = None
         waiting = self._wait
+        if self._skip_due:
+            self._skip()
         task = self.fc.announce(t, len(waiting))
         if task is None:
             return
@@ -639,7 +669,7 @@ class Simulation:
         if self.record_events:
             self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
         self._leave(w)
-        if award.kind == BidKind.RESERVATION.value:
+        if award.kind == _RESERVATION:
             agent.won(award, socs[w], t, wait_s=winner.value)
             self._schedule_reservation_check(w, t)
         else:
@@ -674,7 +704,8 @@ class Simulation:
         if self._q > 0:  # the measured value first drops to thr when the truth passes:
             thr = (math.floor(thr / self._q + 1e-9) + 0.5) * self._q
         t_abort = max(s0 - thr, 0.0) / rate_m
-        self._log(t, "takeoff", i, a.order_id, round(a.soc_takeoff_percent, 9))
+        if self.record_events:
+            self._log(t, "takeoff", i, a.order_id, round(a.soc_takeoff_percent, 9))
         if t_arrive <= t_abort:
             soc = s0 - rate_m * t_arrive
             self._schedule(i, t + t_arrive, "delivered", soc, t_arrive * p.speed_m_s, 0.0)
@@ -706,6 +737,8 @@ class Simulation:
             _, soc, dist, payload = ev
             a = agent.delivered(t)
             if a.order_id in self.fc.queue:  # back in the queue meanwhile (not here)
+                if self._skip_due:
+                    self._skip()
                 q = self.fc.queue.position(a.order_id)
                 self.fc.delivered(a.order_id, t, i)
                 self._dequeued(q)
@@ -726,7 +759,8 @@ class Simulation:
             requeue = agent.landed(t)
             self._soc0[i] = ev[1]
             self._t0[i] = t
-            self._log(t, "landed", i, requeue, round(ev[1], 9))
+            if self.record_events:
+                self._log(t, "landed", i, requeue, round(ev[1], 9))
             if requeue is not None:
                 self._requeue(requeue, t)
             self._join(i)
@@ -830,6 +864,8 @@ class Simulation:
                 break
             if t_arr == t_evt:
                 self._on_arrival(k)
+                if self._skip_due:
+                    self._skip()
                 self.fc.add_order(self._orders[k])
                 self._queued(k)
                 self._log(t_arr, "order", -1, k, None)
@@ -840,6 +876,8 @@ class Simulation:
             else:
                 self._measure_accuracy()
                 self._wk += 1
+        if self._skip_due:
+            self._skip()
         self._now = max(self._now, min(t_stop, horizon))
 
     def finish(self) -> SimResult:
@@ -878,7 +916,6 @@ class Simulation:
         self._ea = wider(self._ea, math.inf)
         self._eb = wider(self._eb, -math.inf)
         self._offsets = np.arange(new + 1) * self._period
-        self._steps = np.arange(new + 1, dtype=float)
 
     def _line(self, i: int) -> None:
         """UAV ``i``'s linear policy as a row of :attr:`_lines` (after it learned)."""
