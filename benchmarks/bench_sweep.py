@@ -38,7 +38,7 @@ from fleet_controller.experiments.sweep import (
 TAUS = PAPER_TAUS
 STRATEGIES = PAPER_STRATEGIES
 FULL_RUNS = 20
-BUDGET_S = 30 * 60
+BUDGET_S = 5 * 60  # issue 11: the paper grid in 5 minutes on 2 cores
 
 
 def main() -> int:
