@@ -76,7 +76,7 @@ _SOC_EPS = 1e-9
 _BELOW_FULL = math.nextafter(100.0, 0.0)
 
 #: Bid windows are computed ahead for this many future orders.
-_CHUNK = 256
+_CHUNK = 64
 
 _NO_EVENT = (math.inf, 0, -1, 0)
 _RESERVATION = BidKind.RESERVATION.value
@@ -191,7 +191,8 @@ class Simulation:
         # every task (a threshold) is "uniform": its start is in ``_uniform`` while it
         # waits, and it has no ``_ea`` row.
         self._ta = np.full((n, self._n_orders), np.inf)
-        self._tb = np.full((n, self._n_orders), -np.inf)
+        self._tb = np.full((n, self._n_orders), np.inf)
+        self._tb_used: set[int] = set()  # UAVs whose _tb row may hold values below +inf
         self._ea = np.full((n, self._n_orders), np.inf)
         self._eb = np.full((n, self._n_orders), -np.inf)
         self._eb_used: set[int] = set()  # UAVs whose _eb row may hold finite values
@@ -354,31 +355,36 @@ class Simulation:
             lo = np.where(lo < 100.0, -np.inf, lo)
         return self._obs_window_to_true(lo, hi)
 
-    def _windows_for(self, i: int, ids: np.ndarray) -> None:
-        """Store UAV ``i``'s bid windows for orders ``ids``."""
+    def _windows_for(self, i: int, ids: np.ndarray) -> np.ndarray:
+        """Store UAV ``i``'s bid windows for orders ``ids``; returns their ``_ea``."""
         if not ids.size:
-            return
+            return np.empty(0)
         lo = self._rising_lo(self.agents[i], ids)
         if lo is None:
             lo, hi = self._policy_window(
                 self.agents[i], self._dist[ids], self._mass[ids], any_bid=True
             )
             if hi.min() < np.inf:
-                self._closing_windows_for(i, ids, lo, hi)
-                return
+                return self._closing_windows_for(i, ids, lo, hi)
         # bids at any SoC above lo: every window stays open
         ta = self._time_reaching(i, lo)
         self._ta[i][ids] = ta
-        self._tb[i][ids] = np.inf
+        if i in self._tb_used:
+            self._tb[i][ids] = np.inf
         self._ea[i][ids] = ta
         if i in self._eb_used:
             self._eb[i][ids] = -np.inf
+        return ta
 
-    def _closing_windows_for(self, i: int, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    def _closing_windows_for(
+        self, i: int, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> np.ndarray:
         ta, tb = self._soc_window_to_time(i, lo, hi)
         self._ta[i][ids] = ta
         self._tb[i][ids] = tb
-        self._ea[i][ids] = np.where(tb == np.inf, ta, np.inf)
+        self._tb_used.add(i)
+        ea = np.where(tb == np.inf, ta, np.inf)
+        self._ea[i][ids] = ea
         closes = np.isfinite(tb)
         now = closes & (ta == -np.inf)
         if now.any():
@@ -391,14 +397,16 @@ class Simulation:
             self._closing.setdefault(i, []).extend(
                 zip(ids[later].tolist(), ta[later].tolist(), tb[later].tolist(), strict=True)
             )
+        return ea
 
-    def _refresh_windows(self, i: int) -> float | None:
+    def _refresh_windows(self, i: int) -> float | np.ndarray:
         """Bid windows of UAV ``i`` (just landed or started) for every order it may see.
 
         That is every unfinished order (queued, or in flight and maybe re-queued later) and
         the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
-        A threshold's window does not depend on the task: then it is stored for every order
-        and its start returned (the UAV is uniform).
+        Returns the queued orders' ``_ea``, in queue order. A threshold's window does not
+        depend on the task: then it is stored for every order and its start returned (the
+        UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
         self._closing.pop(i, None)
@@ -412,7 +420,8 @@ class Simulation:
                 lo = (math.ceil(lo / self._q - 1e-9) - 0.5) * self._q
             start = self._time_reaching_one(i, lo)
             self._ta[i].fill(start)
-            self._tb[i].fill(np.inf)
+            if i in self._tb_used:
+                self._tb[i].fill(np.inf)
             self._win_end[i] = sys.maxsize
             return start
         end = min(self._n_orders, self._next_order + _CHUNK)
@@ -422,9 +431,9 @@ class Simulation:
             parts.append(np.fromiter(self._out, dtype=np.intp, count=len(self._out)))
         if end > self._next_order:
             parts.append(np.arange(self._next_order, end))
-        self._windows_for(i, np.concatenate(parts))
+        ea = self._windows_for(i, np.concatenate(parts))
         self._win_end[i] = end
-        return None
+        return ea[:n]
 
     def _on_arrival(self, k: int) -> None:
         if k < self._win_low:
@@ -449,16 +458,14 @@ class Simulation:
 
     def _join(self, i: int) -> None:
         """UAV ``i`` waits at the FC from now on (landed, started, or released an order)."""
-        uniform = self._refresh_windows(i)
-        if uniform is not None:
-            self._uniform[i] = uniform
+        ea = self._refresh_windows(i)
+        if isinstance(ea, float):
+            self._uniform[i] = ea
             if self._hit is not None:
-                self._hit = min(self._hit, self._uniform_first(self._next_tick, uniform))
+                self._hit = min(self._hit, self._uniform_first(self._next_tick, ea))
         else:
-            n = len(self.fc.queue)
-            if n:
-                qa = self._qa[:n]
-                ea = self._ea[i][self._qids[:n]]
+            if ea.size:
+                qa = self._qa[: ea.size]
                 sooner = ea < qa
                 if sooner.any():  # rare: a UAV that lands has less charge than those waiting
                     qa[sooner] = ea[sooner]
@@ -912,7 +919,7 @@ class Simulation:
 
         self._scaled.clear()
         self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
-        self._tb = wider(self._tb, -math.inf)
+        self._tb = wider(self._tb, math.inf)
         self._ea = wider(self._ea, math.inf)
         self._eb = wider(self._eb, -math.inf)
         self._offsets = np.arange(new + 1) * self._period
@@ -1046,6 +1053,7 @@ class Simulation:
         )
         self._ta[:, k] = ta
         self._tb[:, k] = tb
+        self._tb_used.update((tb < np.inf).nonzero()[0].tolist())
         self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
         closes = np.isfinite(tb) & self._wmask
         now = closes & (ta == -np.inf)
