@@ -109,7 +109,8 @@ class UavAgent:
 
     def consider(self, task: TaskAnnouncement, soc_percent: float) -> Bid | None:
         """``Bid?``: a bid for ``task`` at the measured ``soc_percent``, or ``None``."""
-        self._require("consider", UavState.WAIT)
+        if self.state is not UavState.WAIT:
+            self._require("consider", UavState.WAIT)
         decision = self.policy.bid(task.distance_m, task.mass_kg, soc_percent)
         if decision is not None:
             value = decision.value

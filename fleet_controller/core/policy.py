@@ -225,6 +225,13 @@ class LinearSvmPolicy:
         n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         self._norm = n if n > 0 else 1.0
 
+    def _set_w(self, w0: float, w1: float, w2: float) -> None:
+        """:meth:`_set_coef` from three floats."""
+        self._coef = np.array((w0, w1, w2))
+        self._w = (w0, w1, w2)
+        n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        self._norm = n if n > 0 else 1.0
+
     def _scale(self, x: Sequence[float]) -> tuple[float, float, float]:
         mu, sg = self._mu, self._sigma
         return ((x[0] - mu[0]) / sg[0], (x[1] - mu[1]) / sg[1], (x[2] - mu[2]) / sg[2])
@@ -260,7 +267,7 @@ class LinearSvmPolicy:
                 w2 += x2 * c
                 b += update
             t += 1.0
-        self._set_coef(np.array([w0 * wscale, w1 * wscale, w2 * wscale]))
+        self._set_w(w0 * wscale, w1 * wscale, w2 * wscale)
         self.intercept_ = b
         self.t_ = t
         return sumloss
@@ -345,7 +352,13 @@ class LinearSvmPolicy:
 
     def bid(self, distance_m: float, mass_kg: float, soc_percent: float) -> BidDecision | None:
         """Bid ``f(x) / ||w||`` iff ``f(x) >= 0``."""
-        f = self.score(distance_m, mass_kg, soc_percent)
+        mu, sg, w = self._mu, self._sigma, self._w
+        f = (  # score(), inline: the simulator asks for tens of thousands of bids a trial
+            (distance_m - mu[0]) / sg[0] * w[0]
+            + (mass_kg - mu[1]) / sg[1] * w[1]
+            + (soc_percent - mu[2]) / sg[2] * w[2]
+            + self.intercept_
+        )
         if f < 0.0:
             return None
         return BidDecision(value=f / self._norm, score=f)
