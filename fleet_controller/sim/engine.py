@@ -200,7 +200,10 @@ class Simulation:
         self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
         self._uniform: dict[int, float] = {}
         self._win_end = [0] * n  # windows of UAV i are valid for order ids < _win_end[i]
-        self._win_low = 0  # <= _win_end[i] of every waiting UAV
+        # (_win_end[i], i) of the waiting UAVs, a heap (entries of UAVs that left are stale);
+        # a UAV's windows are extended by ever longer chunks while it waits
+        self._ends: list[tuple[int, int]] = []
+        self._chunk = [_CHUNK] * n
         self._wait: list[int] = []  # UAVs in WAIT, by id (all of them, from _start)
         self._wmask = np.zeros(n, dtype=bool)  # the same as a mask
         # -inf for the waiting UAVs that are not uniform, +inf for the others; how many
@@ -425,6 +428,7 @@ class Simulation:
             self._win_end[i] = sys.maxsize
             return start
         end = min(self._n_orders, self._next_order + _CHUNK)
+        self._chunk[i] = _CHUNK
         n = len(self.fc.queue)
         parts = [self._qids[:n]]
         if self._out:
@@ -436,16 +440,16 @@ class Simulation:
         return ea[:n]
 
     def _on_arrival(self, k: int) -> None:
-        if k < self._win_low:
-            return
-        low = math.inf
-        for i in self._wait:
-            if self._win_end[i] <= k:
-                end = min(self._n_orders, k + _CHUNK)
-                self._windows_for(i, np.arange(self._win_end[i], end))
-                self._win_end[i] = end
-            low = min(low, self._win_end[i])
-        self._win_low = low
+        ends = self._ends
+        while ends and ends[0][0] <= k:
+            end, i = heapq.heappop(ends)
+            if not self._wmask[i] or self._win_end[i] != end:
+                continue  # left, or extended by feed()
+            new = min(self._n_orders, k + self._chunk[i])
+            self._chunk[i] *= 2
+            self._windows_for(i, np.arange(end, new))
+            self._win_end[i] = new
+            heapq.heappush(ends, (new, i))
 
     # -- event queue ---------------------------------------------------------------------
 
@@ -476,7 +480,8 @@ class Simulation:
             self._n_general += 1
         bisect.insort(self._wait, i)
         self._wmask[i] = True
-        self._win_low = min(self._win_low, self._win_end[i])
+        if self._win_end[i] < sys.maxsize:
+            heapq.heappush(self._ends, (self._win_end[i], i))
 
     def _leave(self, i: int) -> None:
         """UAV ``i`` stops waiting (it won a task): the queue's earliest starts without it."""
