@@ -693,13 +693,23 @@ class Simulation:
         if not self.skip_idle:
             k = math.floor(t / period) + 1
         else:
-            a = self.agents[i].attempt
+            agent = self.agents[i]
+            a = agent.attempt
             assert a is not None
-            lo, hi = self._policy_window(
-                self.agents[i], np.array([a.distance_m]), np.array([a.mass_kg]), any_bid=False
-            )
-            ta, _ = self._soc_window_to_time(i, lo, hi)
-            start = min(max(float(ta[0]), t), self.agents[i].reserved_until_s)
+            lo = None
+            if isinstance(agent.policy, LinearSvmPolicy):  # [lo, inf), or None
+                lo = agent.policy.required_soc(a.distance_m, a.mass_kg)
+            if lo is not None:  # _policy_window of one task, in floats
+                q = self._q
+                if q > 0 and math.isfinite(lo):
+                    lo = (math.ceil(lo / q - 1e-9) - 0.5) * q
+                ta = self._time_reaching_one(i, lo)
+            else:
+                lo_a, hi_a = self._policy_window(
+                    agent, np.array([a.distance_m]), np.array([a.mass_kg]), any_bid=False
+                )
+                ta = float(self._soc_window_to_time(i, lo_a, hi_a)[0][0])
+            start = min(max(ta, t), agent.reserved_until_s)
             k = max(math.floor(t / period) + 1, math.ceil(start / period))
         self._schedule(i, k * period, "prepare", prio=_P_PREPARE)
 
