@@ -14,13 +14,17 @@ The simulator drives the sans-I/O core (:class:`~fleet_controller.core.fc.Fulfil
   for each order. The simulator jumps straight to the first slot where somebody bids and
   moves the round-robin cursor over the skipped slots in O(1).
 
-The slot search reads an index kept up to date as things change, not the UAVs' windows:
+The slot search reads an index kept up to date as things change, not every UAV's windows:
 for each queued order, in queue order, the earliest time a waiting UAV is inside a window
-of it that stays open (``_qa``; windows that close again, which only a policy that
-prefers low SoC has, are listed apart). A UAV that lands lowers these at most; one that
-leaves makes the index recompute only the orders it was the earliest for; a threshold's
-window is the same for every task and counts once, not once per order. The first
-candidate slot is cached until the queue, the waiting UAVs or their windows change.
+of it that stays open (``_qa``). Windows open now that close later (a policy that prefers
+low SoC) count by their ends, read from the few UAVs that have them; a threshold's window
+is the same for every task and counts once, not once per order. A UAV that lands can only
+lower ``_qa``; one that leaves makes it recompute the orders it was the earliest for. The
+first candidate slot is cached until the queue, the waiting UAVs or their windows change,
+and the FC cursor is moved over skipped slots only when the queue is next read or changed.
+A search is a few vector operations over the queue, and a landing computes the UAV's
+windows for the whole queue at once: no Python loop over the queue, and none over the
+fleet but the one that asks the UAVs inside their windows at an auction.
 
 ``Simulation(config, skip_idle=False)`` is the plain reference: it visits every slot and
 asks every UAV at the FC, as a 2-s tick loop would. Both modes produce identical event
@@ -661,12 +665,16 @@ class Simulation:
         bids: list[Bid] = []
         socs: dict[int, float] = {}
         observe = self._observe if self._q > 0 else None
+        agents, soc0, t0, tau, exp = self.agents, self._soc0, self._t0, self._tau_c, math.exp
         for i in waiting:
-            soc = self._soc_at_fc(i, t)
+            head = 100.0 - soc0[i]  # _soc_at_fc(i, t), inline
+            soc = 100.0 - head * exp(-(t - t0[i]) / tau)
+            if head > 0.0 and soc >= 100.0:
+                soc = _BELOW_FULL
             if observe is not None:
                 soc = observe(soc)
             socs[i] = soc
-            bid = self.agents[i].consider(task, soc)
+            bid = agents[i].consider(task, soc)
             if bid is not None:
                 bids.append(bid)
         award = self.fc.resolve(task, bids)
