@@ -216,7 +216,8 @@ class Simulation:
         self._offsets = np.arange(self._n_orders + 1) * self._period
         # The queue's order ids in queue order, and for each the earliest time a waiting UAV
         # is in an open window for it (min of _ea over the waiting UAVs): the slot search
-        # reads only these. _hit caches the first candidate slot (None: not known).
+        # reads only these. _hit caches the first candidate slot (None: not known), or
+        # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
@@ -226,6 +227,7 @@ class Simulation:
         # (distance, mass) of every order scaled by a learned policy's (mean, scale)
         self._scaled: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._hit: float | None = None
+        self._hit_exact = False
         self._next_tick = 0
         self._next_order = 0
         # Every UAV's linear policy in rows, and its charge (soc0, t0) as arrays, for the bid
@@ -530,9 +532,13 @@ class Simulation:
         self._qa[q] = np.maximum(self._ea[:, oid], self._wfloor).min() if general else np.inf
         # An order appended at the end of the queue is advertised only after the wrap: a
         # candidate slot found before it stays the first one.
-        if self._hit is not None and not (
-            q == n - 1 and self._hit - self._next_tick < n - 1 - queue.next_position()
-        ):
+        if self._hit is None:
+            return
+        if self._closers or self._closing:
+            self._hit = None
+        elif not self._hit_exact:  # the new order may lower the bound
+            self._hit = min(self._hit, self._uniform_first(self._next_tick, self._qa[q]))
+        elif not (q == n - 1 and self._hit - self._next_tick < n - 1 - queue.next_position()):
             self._hit = None
 
     def _dequeued(self, q: int) -> None:
@@ -595,6 +601,16 @@ class Simulation:
                     best = min(best, k0 + j + r * n)
         return self._closing_first(k0, n, p0, best) if self._closing else best
 
+    def _earliest_slot(self, k0: int, n: int) -> float:
+        """A lower bound of :meth:`_first_candidate` in one pass: the first slot at which
+        some waiting UAV is inside a window of some queued order."""
+        if self._closers or self._closing:
+            return k0
+        start = min(self._uniform.values()) if self._uniform else math.inf
+        if self._n_general:
+            start = min(start, float(self._qa[:n].min()))
+        return self._uniform_first(k0, start)
+
     def _uniform_first(self, k0: int, start: float) -> float:
         """The first slot from ``k0`` at or after ``start``."""
         if start <= k0 * self._period:
@@ -636,8 +652,13 @@ class Simulation:
         if not self.skip_idle:
             return k0
         hit = self._hit
-        if hit is None:
-            hit = self._hit = self._first_candidate(k0, n)
+        if hit is None or (hit < k_end and not self._hit_exact):
+            if hit is None:
+                hit = self._hit = self._earliest_slot(k0, n)
+                self._hit_exact = False
+            if hit < k_end:  # somebody may be ready before the event: find when exactly
+                hit = self._hit = self._first_candidate(k0, n)
+                self._hit_exact = True
         if hit < k_end:
             k = int(hit)
             self._skip_due += k - k0
