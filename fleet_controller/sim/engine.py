@@ -530,8 +530,6 @@ class Simulation:
         self._qids[q] = oid
         general = self._n_general
         self._qa[q] = np.maximum(self._ea[:, oid], self._wfloor).min() if general else np.inf
-        # An order appended at the end of the queue is advertised only after the wrap: a
-        # candidate slot found before it stays the first one.
         if self._hit is None:
             return
         if self._closers or self._closing:
@@ -539,6 +537,8 @@ class Simulation:
         elif not self._hit_exact:  # the new order may lower the bound
             self._hit = min(self._hit, self._uniform_first(self._next_tick, self._qa[q]))
         elif not (q == n - 1 and self._hit - self._next_tick < n - 1 - queue.next_position()):
+            # (an order appended at the end of the queue is advertised only after the wrap:
+            # a candidate slot found before the wrap stays the first one)
             self._hit = None
 
     def _dequeued(self, q: int) -> None:
