@@ -14,6 +14,18 @@ The simulator drives the sans-I/O core (:class:`~fleet_controller.core.fc.Fulfil
   for each order. The simulator jumps straight to the first slot where somebody bids and
   moves the round-robin cursor over the skipped slots in O(1).
 
+The slot search reads an index kept up to date as things change, not every UAV's windows:
+for each queued order, in queue order, the earliest time a waiting UAV is inside a window
+of it that stays open (``_qa``). Windows open now that close later (a policy that prefers
+low SoC) count by their ends, read from the few UAVs that have them; a threshold's window
+is the same for every task and counts once, not once per order. A UAV that lands can only
+lower ``_qa``; one that leaves makes it recompute the orders it was the earliest for. The
+first candidate slot is cached until the queue, the waiting UAVs or their windows change,
+and the FC cursor is moved over skipped slots only when the queue is next read or changed.
+A search is a few vector operations over the queue, and a landing computes the UAV's
+windows for the whole queue at once: no Python loop over the queue, and none over the
+fleet but the one that asks the UAVs inside their windows at an auction.
+
 ``Simulation(config, skip_idle=False)`` is the plain reference: it visits every slot and
 asks every UAV at the FC, as a 2-s tick loop would. Both modes produce identical event
 logs (a test checks this), and candidate slots found by the fast path are always confirmed
@@ -25,6 +37,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,7 +52,7 @@ from fleet_controller.core.fc import FulfilmentCentre
 from fleet_controller.core.messages import Bid, BidKind
 from fleet_controller.core.metrics import n_weeks, summarize
 from fleet_controller.core.orders import Order
-from fleet_controller.core.policy import LinearSvmPolicy
+from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
 from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule, streams
 from fleet_controller.sim.artefacts import FleetPolicies
 
@@ -67,7 +80,10 @@ _SOC_EPS = 1e-9
 _BELOW_FULL = math.nextafter(100.0, 0.0)
 
 #: Bid windows are computed ahead for this many future orders.
-_CHUNK = 256
+_CHUNK = 64
+
+_NO_EVENT = (math.inf, 0, -1, 0)
+_RESERVATION = BidKind.RESERVATION.value
 
 
 @dataclass(slots=True)
@@ -168,14 +184,50 @@ class Simulation:
         self._flight: list[tuple[Any, ...] | None] = [None] * n
         self._heap: list[tuple[float, int, int, int]] = []
         self._token = [0] * n
-        # Bid windows in time, per order and UAV (order-major so that the look-ahead
-        # gathers contiguous rows); only the rows of waiting UAVs (_wmask) are current.
-        self._ta = np.full((self._n_orders, n), np.inf)
-        self._tb = np.full((self._n_orders, n), -np.inf)
+        self._arrival_s = [o.arrival_s for o in self._orders]
+        # Bid windows [ta, tb] in time, per UAV and order; only the rows of waiting UAVs are
+        # current. ``_ea`` is the start of each window that stays open (``tb`` is +inf, the
+        # usual case: charging only brings a UAV closer to bidding), +inf for the others.
+        # ``_eb`` is the end of each window open from the start (``ta`` is -inf) that closes
+        # (a policy that prefers low SoC), -inf for the others; ``_closers`` are the waiting
+        # UAVs with such windows. The other windows that close again (none of the policies
+        # here has them) are listed in ``_closing``. A UAV whose window is the same for
+        # every task (a threshold) is "uniform": its start is in ``_uniform`` while it
+        # waits, and it has no ``_ea`` row.
+        self._ta = np.full((n, self._n_orders), np.inf)
+        self._tb = np.full((n, self._n_orders), np.inf)
+        self._tb_used: set[int] = set()  # UAVs whose _tb row may hold values below +inf
+        self._ea = np.full((n, self._n_orders), np.inf)
+        self._eb = np.full((n, self._n_orders), -np.inf)
+        self._eb_used: set[int] = set()  # UAVs whose _eb row may hold finite values
+        self._closers: set[int] = set()
+        self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
+        self._uniform: dict[int, float] = {}
         self._win_end = [0] * n  # windows of UAV i are valid for order ids < _win_end[i]
-        self._wait: list[int] = list(range(n))  # UAVs in WAIT, by id
-        self._wmask = np.ones(n, dtype=bool)  # the same as a mask
+        # (_win_end[i], i) of the waiting UAVs, a heap (entries of UAVs that left are stale);
+        # a UAV's windows are extended by ever longer chunks while it waits
+        self._ends: list[tuple[int, int]] = []
+        self._chunk = [_CHUNK] * n
+        self._wait: list[int] = []  # UAVs in WAIT, by id (all of them, from _start)
+        self._wmask = np.zeros(n, dtype=bool)  # the same as a mask
+        # -inf for the waiting UAVs that are not uniform, +inf for the others; how many
+        self._wfloor = np.full(n, np.inf)
+        self._n_general = 0
         self._offsets = np.arange(self._n_orders + 1) * self._period
+        # The queue's order ids in queue order, and for each the earliest time a waiting UAV
+        # is in an open window for it (min of _ea over the waiting UAVs): the slot search
+        # reads only these. _hit caches the first candidate slot (None: not known), or
+        # only a lower bound of it (_hit_exact False).
+        self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
+        self._qa = np.zeros(self._n_orders + 1)
+        self._out: set[int] = set()  # orders awarded and not delivered nor queued again
+        # Slots the FC cursor still has to skip: applied before the queue is next read or
+        # changed (skipping a then b slots of the same queue is skipping a + b).
+        self._skip_due = 0
+        # (distance, mass) of every order scaled by a learned policy's (mean, scale)
+        self._scaled: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._hit: float | None = None
+        self._hit_exact = False
         self._next_tick = 0
         self._next_order = 0
         # Every UAV's linear policy in rows, and its charge (soc0, t0) as arrays, for the bid
@@ -244,13 +296,66 @@ class Simulation:
         """
         s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
         head = 100.0 - s0
-        lo_w, hi_w = lo - _SOC_EPS, hi + _SOC_EPS
+        hi_w = hi + _SOC_EPS
         with np.errstate(divide="ignore", invalid="ignore"):
-            ta = t0 + tau * np.log(head / (100.0 - lo_w))
             tb = t0 + tau * np.log(head / (100.0 - hi_w))
-        ta = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, ta))
         tb = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, tb))
-        return ta, tb
+        return self._time_reaching(i, lo), tb
+
+    def _time_reaching(self, i: int, lo: np.ndarray) -> np.ndarray:
+        """The lower ends of :meth:`_soc_window_to_time`'s windows alone (the same values,
+        computed in place)."""
+        s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
+        lo_w = lo - _SOC_EPS
+        ta = 100.0 - lo_w
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(100.0 - s0, ta, out=ta)
+            np.log(ta, out=ta)
+        ta *= tau
+        ta += t0
+        np.putmask(ta, lo >= 100.0, np.inf)
+        np.putmask(ta, lo_w <= s0, -np.inf)
+        return ta
+
+    def _time_reaching_one(self, i: int, lo: float) -> float:
+        """:meth:`_time_reaching` of one value."""
+        s0 = self._soc0[i]
+        lo_w = lo - _SOC_EPS
+        if lo_w <= s0:
+            return -math.inf
+        if lo >= 100.0:
+            return math.inf
+        return float(self._t0[i] + self._tau_c * np.log((100.0 - s0) / (100.0 - lo_w)))
+
+    def _rising_lo(self, agent: UavAgent, ids: np.ndarray) -> np.ndarray | None:
+        """The lower ends (true SoC) of the windows of a learned policy whose score rises
+        with SoC, which are ``[lo, inf)``: :meth:`_policy_window`'s values, from features
+        scaled once per trial. ``None`` for other policies."""
+        pol = agent.policy
+        if not isinstance(pol, LinearSvmPolicy):
+            return None
+        w0, w1, w2 = pol.coef_.tolist()
+        if not w2 > 0:
+            return None
+        (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
+        scaled = self._scaled.get((mu0, sg0, mu1, sg1))
+        if scaled is None:
+            scaled = (self._dist - mu0) / sg0, (self._mass - mu1) / sg1
+            self._scaled[(mu0, sg0, mu1, sg1)] = scaled
+        a = scaled[0][ids] * w0
+        a += scaled[1][ids] * w1
+        a += pol.intercept_
+        lo = mu2 - a * sg2 / w2  # LinearSvmPolicy.soc_window
+        if agent.reservations:
+            np.putmask(lo, lo < 100.0, -np.inf)
+        q = self._q
+        if q > 0:  # _obs_window_to_true
+            lo /= q
+            lo -= 1e-9
+            np.ceil(lo, out=lo)
+            lo -= 0.5
+            lo *= q
+        return lo
 
     def _policy_window(self, agent: UavAgent, d: np.ndarray, m: np.ndarray, *, any_bid: bool):
         lo, hi = agent.policy.soc_window(d, m)
@@ -259,30 +364,98 @@ class Simulation:
             lo = np.where(lo < 100.0, -np.inf, lo)
         return self._obs_window_to_true(lo, hi)
 
-    def _windows_for(self, i: int, ids: np.ndarray) -> None:
-        lo, hi = self._policy_window(self.agents[i], self._dist[ids], self._mass[ids], any_bid=True)
-        self._ta[ids, i], self._tb[ids, i] = self._soc_window_to_time(i, lo, hi)
+    def _windows_for(self, i: int, ids: np.ndarray) -> np.ndarray:
+        """Store UAV ``i``'s bid windows for orders ``ids``; returns their ``_ea``."""
+        if not ids.size:
+            return np.empty(0)
+        lo = self._rising_lo(self.agents[i], ids)
+        if lo is None:
+            lo, hi = self._policy_window(
+                self.agents[i], self._dist[ids], self._mass[ids], any_bid=True
+            )
+            if hi.min() < np.inf:
+                return self._closing_windows_for(i, ids, lo, hi)
+        # bids at any SoC above lo: every window stays open
+        ta = self._time_reaching(i, lo)
+        self._ta[i][ids] = ta
+        if i in self._tb_used:
+            self._tb[i][ids] = np.inf
+        self._ea[i][ids] = ta
+        if i in self._eb_used:
+            self._eb[i][ids] = -np.inf
+        return ta
 
-    def _refresh_windows(self, i: int) -> None:
+    def _closing_windows_for(
+        self, i: int, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> np.ndarray:
+        ta, tb = self._soc_window_to_time(i, lo, hi)
+        self._ta[i][ids] = ta
+        self._tb[i][ids] = tb
+        self._tb_used.add(i)
+        ea = np.where(tb == np.inf, ta, np.inf)
+        self._ea[i][ids] = ea
+        closes = np.isfinite(tb)
+        now = closes & (ta == -np.inf)
+        if now.any():
+            self._eb_used.add(i)
+            self._closers.add(i)
+        if i in self._eb_used:
+            self._eb[i][ids] = np.where(now, tb, -np.inf)
+        later = (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0]
+        if later.size:
+            self._closing.setdefault(i, []).extend(
+                zip(ids[later].tolist(), ta[later].tolist(), tb[later].tolist(), strict=True)
+            )
+        return ea
+
+    def _refresh_windows(self, i: int) -> float | np.ndarray:
         """Bid windows of UAV ``i`` (just landed or started) for every order it may see.
 
         That is every unfinished order (queued, or in flight and maybe re-queued later) and
         the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
+        Returns the queued orders' ``_ea``, in queue order. A threshold's window does not
+        depend on the task: then it is stored for every order and its start returned (the
+        UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
+        self._closing.pop(i, None)
+        self._closers.discard(i)
+        agent = self.agents[i]
+        if isinstance(agent.policy, ThresholdPolicy):  # [threshold, inf) for every task
+            lo = agent.policy.threshold_percent
+            if agent.reservations and lo < 100.0:
+                lo = -math.inf
+            elif self._q > 0:  # _obs_window_to_true
+                lo = (math.ceil(lo / self._q - 1e-9) - 0.5) * self._q
+            start = self._time_reaching_one(i, lo)
+            self._ta[i].fill(start)
+            if i in self._tb_used:
+                self._tb[i].fill(np.inf)
+            self._win_end[i] = sys.maxsize
+            return start
         end = min(self._n_orders, self._next_order + _CHUNK)
-        known = self.fc.queue.ids()
-        known += [a.attempt.order_id for a in self.agents if a.attempt is not None]
-        known += range(self._next_order, end)
-        self._windows_for(i, np.fromiter(known, dtype=np.intp, count=len(known)))
+        self._chunk[i] = _CHUNK
+        n = len(self.fc.queue)
+        parts = [self._qids[:n]]
+        if self._out:
+            parts.append(np.fromiter(self._out, dtype=np.intp, count=len(self._out)))
+        if end > self._next_order:
+            parts.append(np.arange(self._next_order, end))
+        ea = self._windows_for(i, np.concatenate(parts))
         self._win_end[i] = end
+        return ea[:n]
 
     def _on_arrival(self, k: int) -> None:
-        for i in self._wait:
-            if self._win_end[i] <= k:
-                end = min(self._n_orders, k + _CHUNK)
-                self._windows_for(i, np.arange(self._win_end[i], end))
-                self._win_end[i] = end
+        ends = self._ends
+        while ends and ends[0][0] <= k:
+            end, i = heapq.heappop(ends)
+            if not self._wmask[i] or self._win_end[i] != end:
+                continue  # left, or extended by feed()
+            new = min(self._n_orders, k + self._chunk[i])
+            self._chunk[i] *= 2
+            self._windows_for(i, np.arange(end, new))
+            self._win_end[i] = new
+            heapq.heappush(ends, (new, i))
 
     # -- event queue ---------------------------------------------------------------------
 
@@ -291,23 +464,173 @@ class Simulation:
         self._flight[i] = (kind, *data)
         heapq.heappush(self._heap, (t, prio, i, self._token[i]))
 
-    def _peek_uav_event(self) -> tuple[float, int, int]:
-        heap = self._heap
-        while heap:
-            t, prio, i, tok = heap[0]
-            if tok == self._token[i]:
-                return t, prio, i
-            heapq.heappop(heap)
-        return math.inf, 0, -1
-
     # -- the slot search (the fast path) -------------------------------------------------
 
-    def _set_waiting(self, i: int, waiting: bool) -> None:
-        if waiting:
-            bisect.insort(self._wait, i)
+    def _join(self, i: int) -> None:
+        """UAV ``i`` waits at the FC from now on (landed, started, or released an order)."""
+        ea = self._refresh_windows(i)
+        if isinstance(ea, float):
+            self._uniform[i] = ea
+            if self._hit is not None:
+                self._hit = min(self._hit, self._uniform_first(self._next_tick, ea))
         else:
-            self._wait.remove(i)
-        self._wmask[i] = waiting
+            if ea.size:
+                qa = self._qa[: ea.size]
+                sooner = ea < qa
+                if sooner.any():  # rare: a UAV that lands has less charge than those waiting
+                    qa[sooner] = ea[sooner]
+                    self._hit = None
+            if i in self._closing or i in self._closers:
+                self._hit = None
+            self._wfloor[i] = -np.inf
+            self._n_general += 1
+        bisect.insort(self._wait, i)
+        self._wmask[i] = True
+        if self._win_end[i] < sys.maxsize:
+            heapq.heappush(self._ends, (self._win_end[i], i))
+
+    def _leave(self, i: int) -> None:
+        """UAV ``i`` stops waiting (it won a task): the queue's earliest starts without it."""
+        self._wait.remove(i)
+        self._wmask[i] = False
+        self._closing.pop(i, None)
+        self._closers.discard(i)
+        self._hit = None
+        if self._uniform.pop(i, None) is not None:
+            return
+        self._wfloor[i] = np.inf
+        self._n_general -= 1
+        n = len(self.fc.queue)
+        if n:
+            qa = self._qa[:n]
+            qids = self._qids[:n]
+            redo = self._ea[i][qids] == qa
+            redo &= qa < np.inf
+            redo = redo.nonzero()[0]
+            if not redo.size:
+                return
+            if self._n_general:  # over the other waiting UAVs
+                starts = np.take(self._ea, qids[redo], axis=1)
+                np.maximum(starts, self._wfloor[:, None], out=starts)
+                qa[redo] = starts.min(axis=0)
+            else:
+                qa[redo] = np.inf
+
+    def _queued(self, oid: int) -> None:
+        """``oid`` just joined the FC's queue (arrived, or back): index it."""
+        queue = self.fc.queue
+        q = queue.position(oid)
+        n = len(queue)
+        if n > self._qids.size:
+            self._qids = np.concatenate((self._qids, np.zeros(n, dtype=np.intp)))
+            self._qa = np.concatenate((self._qa, np.zeros(n)))
+        if q < n - 1:
+            self._qids[q + 1 : n] = self._qids[q : n - 1]
+            self._qa[q + 1 : n] = self._qa[q : n - 1]
+        self._qids[q] = oid
+        general = self._n_general
+        self._qa[q] = np.maximum(self._ea[:, oid], self._wfloor).min() if general else np.inf
+        if self._hit is None:
+            return
+        if self._closers or self._closing:
+            self._hit = None
+        elif not self._hit_exact:  # the new order may lower the bound
+            self._hit = min(self._hit, self._uniform_first(self._next_tick, self._qa[q]))
+        elif not (q == n - 1 and self._hit - self._next_tick < n - 1 - queue.next_position()):
+            # (an order appended at the end of the queue is advertised only after the wrap:
+            # a candidate slot found before the wrap stays the first one)
+            self._hit = None
+
+    def _dequeued(self, q: int) -> None:
+        """The order at position ``q`` of the queue just left it."""
+        n = len(self.fc.queue)
+        self._qids[q:n] = self._qids[q + 1 : n + 1]
+        self._qa[q:n] = self._qa[q + 1 : n + 1]
+        self._hit = None
+
+    def _skip(self) -> None:
+        self.fc.skip(self._skip_due)
+        self._skip_due = 0
+
+    def _requeue(self, oid: int, t: float, **kw: Any) -> None:
+        self._out.discard(oid)
+        if self._skip_due:
+            self._skip()
+        queue = self.fc.queue
+        before = len(queue)
+        self.fc.requeue(oid, t, **kw)
+        if len(queue) > before:
+            self._queued(oid)
+
+    def _first_candidate(self, k0: int, n: int) -> float:
+        """The first slot from ``k0`` at which a waiting UAV may bid for the order advertised
+        then, as long as nothing changes (``inf``: none)."""
+        period = self._period
+        if self._skip_due:
+            self._skip()
+        p0 = self.fc.queue.next_position()
+        best: float = math.inf
+        if self._uniform:  # a threshold bids for whatever is advertised
+            best = self._uniform_first(k0, min(self._uniform.values()))
+            if best == k0:
+                return k0
+        if self._n_general:
+            qa = self._qa[:n]
+            if p0:  # in the order of advertisement from slot k0
+                qa = np.concatenate((qa[p0:], qa[:p0]))
+            times = k0 * period + self._offsets[:n]
+            hits = qa <= times
+            if self._closers:  # or in a window that is still open then
+                qids = self._qids[:n]
+                ends = np.max([self._eb[i][qids] for i in self._closers], axis=0)
+                if p0:
+                    ends = np.concatenate((ends[p0:], ends[:p0]))
+                hits |= times <= ends
+            j = int(hits.argmax())
+            if hits[j]:  # in the first round of the queue
+                best = min(best, k0 + j)
+            else:  # later: the order at j is advertised again every n slots
+                late = qa - times
+                lead = float(late.min())
+                if lead < math.inf:  # the first round r in which some start has passed
+                    span = n * period
+                    r = math.ceil(lead / span)
+                    if lead > r * span:  # (the quotient was rounded down)
+                        r += 1
+                    j = int((late <= r * span).argmax())
+                    best = min(best, k0 + j + r * n)
+        return self._closing_first(k0, n, p0, best) if self._closing else best
+
+    def _earliest_slot(self, k0: int, n: int) -> float:
+        """A lower bound of :meth:`_first_candidate` in one pass: the first slot at which
+        some waiting UAV is inside a window of some queued order."""
+        if self._closers or self._closing:
+            return k0
+        start = min(self._uniform.values()) if self._uniform else math.inf
+        if self._n_general:
+            start = min(start, float(self._qa[:n].min()))
+        return self._uniform_first(k0, start)
+
+    def _uniform_first(self, k0: int, start: float) -> float:
+        """The first slot from ``k0`` at or after ``start``."""
+        if start <= k0 * self._period:
+            return k0
+        return math.ceil(start / self._period) if start < math.inf else math.inf
+
+    def _closing_first(self, k0: int, n: int, p0: int, best: float) -> float:
+        """:meth:`_first_candidate` with the windows that close again (rare)."""
+        period = self._period
+        queue = self.fc.queue
+        for windows in self._closing.values():
+            for oid, ta, tb in windows:
+                if oid in queue:
+                    j = (queue.position(oid) - p0) % n
+                    t = (k0 + j) * period
+                    if t < ta:
+                        j += n * math.ceil((ta - t) / (n * period))
+                    if k0 + j < best and (k0 + j) * period <= tb:
+                        best = k0 + j
+        return best
 
     def _next_bid_slot(self, t_event: float) -> int | None:
         """First slot before ``t_event`` where somebody may bid; skips the others.
@@ -328,31 +651,20 @@ class Simulation:
             return None
         if not self.skip_idle:
             return k0
-        seg_len = min(n, m)
-        seg = np.fromiter(self.fc.queue.upcoming(seg_len), dtype=np.intp, count=seg_len)
-        ta = self._ta[seg]
-        tb = self._tb[seg]
-        times = (k0 * period + self._offsets[:seg_len])[:, None]
-        hits = ((ta <= times) & (times <= tb) & self._wmask).any(axis=1)
-        j = int(hits.argmax())
-        if hits[j]:
-            self.fc.skip(j)
-            self._next_tick = k0 + j
-            return k0 + j
-        if m > n:  # whole cycles of the queue remain before the event
-            r = np.arange(n)[:, None]
-            t_k0 = k0 * period
-            with np.errstate(invalid="ignore"):
-                earliest = np.maximum(np.ceil((ta - t_k0) / period), n)
-                delta = r + n * np.ceil((earliest - r) / n)
-                ok = np.isfinite(delta) & (t_k0 + delta * period <= tb) & self._wmask
-            if ok.any():
-                dmin = int(delta[ok].min())
-                if dmin < m:
-                    self.fc.skip(dmin)
-                    self._next_tick = k0 + dmin
-                    return k0 + dmin
-        self.fc.skip(m)
+        hit = self._hit
+        if hit is None or (hit < k_end and not self._hit_exact):
+            if hit is None:
+                hit = self._hit = self._earliest_slot(k0, n)
+                self._hit_exact = False
+            if hit < k_end:  # somebody may be ready before the event: find when exactly
+                hit = self._hit = self._first_candidate(k0, n)
+                self._hit_exact = True
+        if hit < k_end:
+            k = int(hit)
+            self._skip_due += k - k0
+            self._next_tick = k
+            return k
+        self._skip_due += m
         self._next_tick = k_end
         return None
 
@@ -361,31 +673,44 @@ class Simulation:
     def _auction(self, k: int) -> None:
         t = k * self._period
         self._next_tick = k + 1
+        self._hit = None
         waiting = self._wait
+        if self._skip_due:
+            self._skip()
         task = self.fc.announce(t, len(waiting))
         if task is None:
             return
         if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
-            ta, tb = self._ta[task.order_id], self._tb[task.order_id]
+            ta, tb = self._ta[:, task.order_id].tolist(), self._tb[:, task.order_id].tolist()
             waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
         bids: list[Bid] = []
         socs: dict[int, float] = {}
+        observe = self._observe if self._q > 0 else None
+        agents, soc0, t0, tau, exp = self.agents, self._soc0, self._t0, self._tau_c, math.exp
         for i in waiting:
-            soc = self._observe(self._soc_at_fc(i, t))
+            head = 100.0 - soc0[i]  # _soc_at_fc(i, t), inline
+            soc = 100.0 - head * exp(-(t - t0[i]) / tau)
+            if head > 0.0 and soc >= 100.0:
+                soc = _BELOW_FULL
+            if observe is not None:
+                soc = observe(soc)
             socs[i] = soc
-            bid = self.agents[i].consider(task, soc)
+            bid = agents[i].consider(task, soc)
             if bid is not None:
                 bids.append(bid)
         award = self.fc.resolve(task, bids)
         if award is None:
             return
+        self._dequeued(self.fc.queue.position(award.order_id))
+        self._out.add(award.order_id)
         self.auctions += 1
         w = award.uav_id
         winner = next(b for b in bids if b.uav_id == w)
         agent = self.agents[w]
-        self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
-        self._set_waiting(w, False)
-        if award.kind == BidKind.RESERVATION.value:
+        if self.record_events:
+            self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
+        self._leave(w)
+        if award.kind == _RESERVATION:
             agent.won(award, socs[w], t, wait_s=winner.value)
             self._schedule_reservation_check(w, t)
         else:
@@ -397,13 +722,23 @@ class Simulation:
         if not self.skip_idle:
             k = math.floor(t / period) + 1
         else:
-            a = self.agents[i].attempt
+            agent = self.agents[i]
+            a = agent.attempt
             assert a is not None
-            lo, hi = self._policy_window(
-                self.agents[i], np.array([a.distance_m]), np.array([a.mass_kg]), any_bid=False
-            )
-            ta, _ = self._soc_window_to_time(i, lo, hi)
-            start = min(max(float(ta[0]), t), self.agents[i].reserved_until_s)
+            lo = None
+            if isinstance(agent.policy, LinearSvmPolicy):  # [lo, inf), or None
+                lo = agent.policy.required_soc(a.distance_m, a.mass_kg)
+            if lo is not None:  # _policy_window of one task, in floats
+                q = self._q
+                if q > 0 and math.isfinite(lo):
+                    lo = (math.ceil(lo / q - 1e-9) - 0.5) * q
+                ta = self._time_reaching_one(i, lo)
+            else:
+                lo_a, hi_a = self._policy_window(
+                    agent, np.array([a.distance_m]), np.array([a.mass_kg]), any_bid=False
+                )
+                ta = float(self._soc_window_to_time(i, lo_a, hi_a)[0][0])
+            start = min(max(ta, t), agent.reserved_until_s)
             k = max(math.floor(t / period) + 1, math.ceil(start / period))
         self._schedule(i, k * period, "prepare", prio=_P_PREPARE)
 
@@ -420,7 +755,8 @@ class Simulation:
         if self._q > 0:  # the measured value first drops to thr when the truth passes:
             thr = (math.floor(thr / self._q + 1e-9) + 0.5) * self._q
         t_abort = max(s0 - thr, 0.0) / rate_m
-        self._log(t, "takeoff", i, a.order_id, round(a.soc_takeoff_percent, 9))
+        if self.record_events:
+            self._log(t, "takeoff", i, a.order_id, round(a.soc_takeoff_percent, 9))
         if t_arrive <= t_abort:
             soc = s0 - rate_m * t_arrive
             self._schedule(i, t + t_arrive, "delivered", soc, t_arrive * p.speed_m_s, 0.0)
@@ -451,7 +787,15 @@ class Simulation:
         if kind == "delivered":
             _, soc, dist, payload = ev
             a = agent.delivered(t)
-            self.fc.delivered(a.order_id, t, i)
+            if a.order_id in self.fc.queue:  # back in the queue meanwhile (not here)
+                if self._skip_due:
+                    self._skip()
+                q = self.fc.queue.position(a.order_id)
+                self.fc.delivered(a.order_id, t, i)
+                self._dequeued(q)
+            else:
+                self.fc.delivered(a.order_id, t, i)
+            self._out.discard(a.order_id)
             self.delivery_times_s.append(t - float(self._arrival[a.order_id]))
             self._log(t, "delivered", i, a.order_id, None)
             self._leg_home(i, t, soc, dist, payload)
@@ -466,17 +810,17 @@ class Simulation:
             requeue = agent.landed(t)
             self._soc0[i] = ev[1]
             self._t0[i] = t
-            self._log(t, "landed", i, requeue, round(ev[1], 9))
+            if self.record_events:
+                self._log(t, "landed", i, requeue, round(ev[1], 9))
             if requeue is not None:
-                self.fc.requeue(requeue, t)
-            self._refresh_windows(i)
-            self._set_waiting(i, True)
+                self._requeue(requeue, t)
+            self._join(i)
         elif kind == "lost":
             order = agent.lost(t)
             self.lost += 1
             self._log(t, "lost", i, order, None)
             if order is not None:  # the FC sends a replacement parcel later
-                self.fc.requeue(order, t, reason="lost")
+                self._requeue(order, t, reason="lost")
         elif kind == "prepare":
             soc = self._observe(self._soc_at_fc(i, t))
             assert agent.attempt is not None
@@ -486,9 +830,8 @@ class Simulation:
                 self._take_off(i, t)
             elif outcome == "release":  # the order goes back to the queue
                 self._log(t, "released", i, oid, None)
-                self.fc.requeue(oid, t, reason="released")
-                self._refresh_windows(i)
-                self._set_waiting(i, True)
+                self._requeue(oid, t, reason="released")
+                self._join(i)
             else:
                 self._schedule(i, t + self._period, "prepare", prio=_P_PREPARE)
 
@@ -538,8 +881,8 @@ class Simulation:
         cfg = self.cfg
         if cfg.accuracy_samples:
             self._accuracy_setup()
-        for i in range(cfg.uavs):
-            self._refresh_windows(i)
+        for i in range(cfg.uavs):  # every UAV waits, the queue is empty
+            self._join(i)
         horizon = cfg.horizon_s
         self._week_ends = [k * WEEK_S for k in range(1, n_weeks(horizon)) if k * WEEK_S < horizon]
 
@@ -554,14 +897,17 @@ class Simulation:
         self._start()
         horizon = self.cfg.horizon_s
         week_ends = self._week_ends
-        arrivals = self._arrival
+        arrivals = self._arrival_s
+        heap, token = self._heap, self._token
         while True:
             k = self._next_order
-            t_arr = float(arrivals[k]) if k < self._n_orders else math.inf
-            t_uav, prio, i = self._peek_uav_event()
+            t_arr = arrivals[k] if k < self._n_orders else math.inf
+            while heap and heap[0][3] != token[heap[0][2]]:  # superseded
+                heapq.heappop(heap)
+            t_uav, prio, i, _ = heap[0] if heap else _NO_EVENT
             t_week = week_ends[self._wk] if self._wk < len(week_ends) else math.inf
             t_evt = min(t_arr, t_uav, t_week, horizon)
-            slot = self._next_bid_slot(min(t_evt, t_stop))
+            slot = self._next_bid_slot(t_evt if t_evt < t_stop else t_stop)
             if slot is not None:
                 self._auction(slot)
                 continue
@@ -569,7 +915,10 @@ class Simulation:
                 break
             if t_arr == t_evt:
                 self._on_arrival(k)
+                if self._skip_due:
+                    self._skip()
                 self.fc.add_order(self._orders[k])
+                self._queued(k)
                 self._log(t_arr, "order", -1, k, None)
                 self._next_order += 1
             elif t_uav == t_evt and prio < _P_WEEK:
@@ -578,6 +927,8 @@ class Simulation:
             else:
                 self._measure_accuracy()
                 self._wk += 1
+        if self._skip_due:
+            self._skip()
         self._now = max(self._now, min(t_stop, horizon))
 
     def finish(self) -> SimResult:
@@ -590,7 +941,7 @@ class Simulation:
     # -- orders fed one by one (a region's auction, fleet_controller.sim.region) -----------
 
     def _grow(self, need: int) -> None:
-        cap = self._ta.shape[0]
+        cap = self._ta.shape[1]
         if need <= cap:
             return
         new = max(need, 2 * cap, 64)
@@ -604,8 +955,17 @@ class Simulation:
         self._dist = grown(self._dist, 0.0)
         self._mass = grown(self._mass, 0.0)
         self._bearing = grown(self._bearing, 0.0)
-        self._ta = grown(self._ta, math.inf)  # (orders, UAVs): rows grow, columns stay
-        self._tb = grown(self._tb, -math.inf)
+
+        def wider(a: np.ndarray, fill: float) -> np.ndarray:
+            out = np.full((a.shape[0], new), fill)
+            out[:, : a.shape[1]] = a
+            return out
+
+        self._scaled.clear()
+        self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
+        self._tb = wider(self._tb, math.inf)
+        self._ea = wider(self._ea, math.inf)
+        self._eb = wider(self._eb, -math.inf)
         self._offsets = np.arange(new + 1) * self._period
 
     def _line(self, i: int) -> None:
@@ -718,6 +1078,9 @@ class Simulation:
         self._dist[k] = distance_m
         self._mass[k] = mass_kg
         self._bearing[k] = bearing_deg
+        for (mu0, sg0, mu1, sg1), (dn, mn) in self._scaled.items():
+            dn[k] = (self._dist[k] - mu0) / sg0
+            mn[k] = (self._mass[k] - mu1) / sg1
         self._orders.append(
             Order(
                 order_id=k,
@@ -727,12 +1090,23 @@ class Simulation:
                 bearing_deg=float(bearing_deg),
             )
         )
+        self._arrival_s.append(float(arrival_s))
         self._n_orders = k + 1
         ta, tb = (
             windows if windows is not None else self.order_windows(arrival_s, distance_m, mass_kg)
         )
-        self._ta[k] = ta
-        self._tb[k] = tb
+        self._ta[:, k] = ta
+        self._tb[:, k] = tb
+        self._tb_used.update((tb < np.inf).nonzero()[0].tolist())
+        self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
+        closes = np.isfinite(tb) & self._wmask
+        now = closes & (ta == -np.inf)
+        self._eb[:, k] = np.where(now, tb, -np.inf)
+        for i in now.nonzero()[0].tolist():
+            self._eb_used.add(i)
+            self._closers.add(i)
+        for i in (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0].tolist():
+            self._closing.setdefault(i, []).append((k, float(ta[i]), float(tb[i])))
         for i in self._wait:
             if self._win_end[i] == k:
                 self._win_end[i] = k + 1
