@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sitl_tools import check_mission, check_replan, fly_mission, replan_in_flight
+from sitl_tools import check_mission, check_replan, fly_mission, free_instances, replan_in_flight
 
 from fleet_controller.core.errors import CommandRejected
 from fleet_controller.testing import distance_m, offset_m
@@ -125,19 +125,21 @@ async def _on_arducopter(tmp_path: Path, i: int, script: Any) -> Any:
 
 @pytest.mark.asyncio
 async def test_px4_sih_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
-    check_mission("px4", await _on_px4(tmp_path, 8, fly_mission))
+    check_mission("px4", await _on_px4(tmp_path, free_instances("px4", 1), fly_mission))
 
 
 @pytest.mark.asyncio
 async def test_arducopter_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
-    check_mission("ardupilot", await _on_arducopter(tmp_path, 8, fly_mission))
+    check_mission(
+        "ardupilot", await _on_arducopter(tmp_path, free_instances("ardupilot", 1), fly_mission)
+    )
 
 
 @pytest.mark.asyncio
 async def test_px4_sih_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
-    check_replan(await _on_px4(tmp_path, 8, replan_in_flight))
+    check_replan(await _on_px4(tmp_path, free_instances("px4", 1), replan_in_flight))
 
 
 @pytest.mark.asyncio
 async def test_arducopter_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
-    check_replan(await _on_arducopter(tmp_path, 8, replan_in_flight))
+    check_replan(await _on_arducopter(tmp_path, free_instances("ardupilot", 1), replan_in_flight))
