@@ -147,6 +147,51 @@ async def test_twenty_percent_loss_each_way_at_300x_loses_no_vehicle(autopilot: 
     assert metrics["delivered"] > 0
 
 
+@pytest.mark.asyncio
+async def test_a_stream_request_whose_every_try_is_lost_is_sent_again() -> None:
+    """ArduPilot streams nothing until asked: a SET_MESSAGE_INTERVAL lost on every try
+    (here the first round's, all of them) would leave the landed state unknown for good,
+    and the agent would never find its vehicle landed and disarmed, nor bid."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from fleet_controller.core.vehicle import LandedState
+    from fleet_controller.transports.mavlink import MavlinkLink, MavlinkVehicle
+
+    tries = 0
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+
+    def first_round_lost(data: bytes, from_vehicle: bool) -> bool:
+        nonlocal tries
+        if from_vehicle:
+            return False
+        for msg in parser.parse_buffer(data) or []:
+            if (
+                msg.get_type() == "COMMAND_LONG"
+                and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+                and int(msg.param1) == mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+            ):
+                tries += 1
+                return tries <= 5  # the link's command_tries: the whole first round
+        return False
+
+    front, front_socks = reserve_udp_block(1)
+    target, target_socks = reserve_udp_block(1)
+    target_socks[0].close()
+    emu = mav_sim.EmulatorConfig(n_vehicles=1, autopilot="ardupilot", base_port=front)
+    async with (
+        UdpProxy(("127.0.0.1", target), sock=front_socks[0], drop=first_round_lost) as proxy,
+        mav_sim.EmulatedFleet(emu),
+        MavlinkLink(f"udpin:127.0.0.1:{target}") as link,
+        MavlinkVehicle(link, sysid=1) as vehicle,
+    ):
+        async with asyncio.timeout(60):  # only against a hang
+            while vehicle.status.landed is LandedState.UNKNOWN:
+                await asyncio.sleep(0.05)
+    assert vehicle.status.landed is LandedState.ON_GROUND
+    assert tries > 5 and proxy.down.stats.dropped == 5
+
+
 def test_port_blocks_avoid_the_ephemeral_range_and_stay_held() -> None:
     text = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text()
     lo, hi = (int(x) for x in text.split())

@@ -20,6 +20,7 @@ import asyncio
 import math
 import random
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 __all__ = ["Impairment", "ProxyStats", "UdpProxy"]
@@ -115,6 +116,10 @@ class UdpProxy:
         Vehicle-side port.
     sock : socket.socket or None
         An already bound UDP socket for the vehicle side (overrides host/port).
+    drop : callable or None
+        ``drop(datagram, from_vehicle) -> bool``: True drops that datagram (counted in
+        ``dropped``) before the impairment's fates are drawn: a targeted fault, such as
+        every try of one command.
     """
 
     def __init__(
@@ -127,12 +132,14 @@ class UdpProxy:
         host: str = "127.0.0.1",
         port: int = 0,
         sock: socket.socket | None = None,
+        drop: Callable[[bytes, bool], bool] | None = None,
     ) -> None:
         imp = impairment if impairment is not None else Impairment()
         self.target = target
         self.up = _Direction(imp)  # vehicle -> target
         self.down = _Direction(back if back is not None else imp)  # target -> vehicle
         self._rng = random.Random(seed)
+        self._drop = drop
         self._host, self._port, self._sock = host, port, sock
         self._front: _Side | None = None
         self._back: _Side | None = None
@@ -185,6 +192,9 @@ class UdpProxy:
             direction, side, dest = self.down, self._front, self._peer
         stats, imp = direction.stats, direction.impairment
         stats.received += 1
+        if self._drop is not None and self._drop(data, vehicle_side):
+            stats.dropped += 1
+            return
         rng = self._rng
         if rng.random() < imp.loss:
             stats.dropped += 1

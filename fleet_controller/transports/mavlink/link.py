@@ -123,6 +123,8 @@ CMD_DO_REPOSITION = M.MAV_CMD_DO_REPOSITION
 CMD_DO_GRIPPER = M.MAV_CMD_DO_GRIPPER
 CMD_COMPONENT_ARM_DISARM = M.MAV_CMD_COMPONENT_ARM_DISARM
 CMD_SET_MESSAGE_INTERVAL = M.MAV_CMD_SET_MESSAGE_INTERVAL
+#: wall seconds between rounds of stream requests that went unanswered
+STREAM_RETRY_S = 1.0
 CMD_REQUEST_MESSAGE = M.MAV_CMD_REQUEST_MESSAGE
 CMD_DO_SET_MISSION_CURRENT = M.MAV_CMD_DO_SET_MISSION_CURRENT
 MSG_MISSION_CURRENT = M.MAVLINK_MSG_ID_MISSION_CURRENT
@@ -1363,28 +1365,56 @@ class MavlinkVehicle(MissionLegs, TelemetryState):
 
     async def _stream_loop(self) -> None:
         while True:
-            unsupported = 0
-            for msg_id, rate in self._stream_requests():
-                try:
-                    await self._set_interval(msg_id, rate)
-                    if msg_id in self.profile.readiness_streams:
-                        self._streamed.add(msg_id)
-                except CommandRejected as exc:
-                    log.debug("sysid %s: no stream of message %d: %s", self.sysid, msg_id, exc)
-                    unsupported += exc.result == 3  # type: ignore[attr-defined]
-                except LinkTimeout as exc:
-                    log.warning("sysid %s: stream request timed out: %s", self.sysid, exc)
-            if unsupported and self._position is None:
-                # SET_MESSAGE_INTERVAL unknown (old firmware): the legacy stream request
-                rate = max(1, round(self.config.position_rate_hz))
-                self.link.send(
-                    self.link.mav.request_data_stream_encode(self.sysid, self.compid, 0, rate, 1),
-                    self.sysid,
-                )
-            self._streams_done.set()
-            self._updated.set()
             self._reconnected.clear()
+            pending = list(self._stream_requests())
+            first = True
+            while pending and not self._reconnected.is_set():
+                pending, unsupported = await self._request_streams(pending)
+                if first and unsupported and self._position is None:
+                    # SET_MESSAGE_INTERVAL unknown (old firmware): the legacy stream request
+                    rate = max(1, round(self.config.position_rate_hz))
+                    self.link.send(
+                        self.link.mav.request_data_stream_encode(
+                            self.sysid, self.compid, 0, rate, 1
+                        ),
+                        self.sysid,
+                    )
+                if first:
+                    self._streams_done.set()
+                    self._updated.set()
+                    first = False
+                if pending:
+                    # every try of these timed out (a lossy link): a stream never asked
+                    # for is telemetry the agent never gets, so ask again until it is
+                    # answered (or the vehicle reboots, and every request is sent anew)
+                    log.warning(
+                        "sysid %s: %d stream request(s) unanswered, retrying in %.1f s",
+                        *(self.sysid, len(pending), STREAM_RETRY_S),
+                    )
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(STREAM_RETRY_S):
+                            await self._reconnected.wait()
             await self._reconnected.wait()  # a rebooted vehicle forgets its stream rates
+
+    async def _request_streams(
+        self, requests: list[tuple[int, float]]
+    ) -> tuple[list[tuple[int, float]], int]:
+        """Send ``requests``; return the ones no try of which was answered, and how many
+        were refused as UNSUPPORTED."""
+        timed_out: list[tuple[int, float]] = []
+        unsupported = 0
+        for msg_id, rate in requests:
+            try:
+                await self._set_interval(msg_id, rate)
+                if msg_id in self.profile.readiness_streams:
+                    self._streamed.add(msg_id)
+            except CommandRejected as exc:
+                log.debug("sysid %s: no stream of message %d: %s", self.sysid, msg_id, exc)
+                unsupported += exc.result == 3  # type: ignore[attr-defined]
+            except LinkTimeout as exc:
+                log.debug("sysid %s: stream request timed out: %s", self.sysid, exc)
+                timed_out.append((msg_id, rate))
+        return timed_out, unsupported
 
     async def _set_interval(self, msg_id: int, rate_hz: float) -> None:
         interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
