@@ -180,6 +180,32 @@ async def _rates_follow_the_flight(clock: VirtualClock) -> None:
     assert landed >= 1, seen  # a flight ended at the FC during the run
 
 
+async def test_rate_requests_unanswered_on_every_try_are_sent_again(monkeypatch) -> None:
+    """A flight whose rate requests were all lost would fly at the ground's rates; the
+    agent asks again until the vehicle answers, and only for the rates wanted last."""
+    import fleet_controller.runtime.agent_service as agent_service
+
+    monkeypatch.setattr(agent_service, "RATE_RETRY_S", 0.05)
+    sim = SimConfig(uavs=1, seed=0)
+    clock = ScaledClock(1.0)
+    async with FakeVehicle(uav_id=0, clock=clock) as v:
+        svc = AgentService(build_agents(sim, fleet_soh(sim))[0], v, InProcessBus(), clock)
+        v.never_ack("set_telemetry_rate")
+        async with asyncio.TaskGroup() as tg:
+            svc._tg = tg
+            await svc._rates((40.0, 8.0))  # the take-off's: every try lost
+            assert v.rates_hz.get("battery") != 40.0
+            await svc._rates((10.0, 1.0))  # landed before any was answered
+            v.heal()
+            async with asyncio.timeout(30):  # only against a hang
+                while v.rates_hz != {"battery": 10.0, "position": 1.0, "status": 1.0}:
+                    await asyncio.sleep(0.01)
+            await asyncio.sleep(0.2)  # the take-off's rates are not sent after the landing's
+            assert v.rates_hz == {"battery": 10.0, "position": 1.0, "status": 1.0}
+            sent = [args for _, name, args in v.commands if name == "set_telemetry_rate"]
+            assert sent[-3:] == [("battery", 10.0), ("position", 1.0), ("status", 1.0)]
+
+
 async def test_a_lost_bid_never_makes_two_uavs_take_one_order() -> None:
     sim = SimConfig(uavs=6, tau_min=4.0, seed=5, xi=0.55)
     bus = TapBus(drop_bid_every=3)

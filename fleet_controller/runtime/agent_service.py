@@ -17,7 +17,7 @@ from typing import Any
 
 import energy
 from fleet_controller.core.agent import Attempt, LinearTrend, UavAgent, UavState
-from fleet_controller.core.errors import CommandRejected, LinkError
+from fleet_controller.core.errors import CommandRejected, LinkError, LinkTimeout
 from fleet_controller.core.geo import destination, ground_distance_m
 from fleet_controller.core.messages import (
     Award,
@@ -46,6 +46,8 @@ log = logging.getLogger("fleet_controller.runtime")
 
 #: The landing reserve never raises the abort threshold by more than this (% SoC).
 MAX_RESERVE_PERCENT = 2.0
+#: Wall seconds between tries of telemetry rate requests that went unanswered.
+RATE_RETRY_S = 1.0
 
 
 JOURNAL_VERSION = 1
@@ -235,6 +237,7 @@ class AgentService:
         self._bids: dict[int, Bid] = {}
         self._mission: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
+        self._rates_wanted = 0  # how many times rates were asked for (the last one holds)
         self._status_changed = asyncio.Event()
         #: the mission phase flown now (or last), None before the first mission
         self.phase: Phase | None = None
@@ -450,7 +453,7 @@ class AgentService:
         """After an unexpected error in the mission code: safe first, then the books."""
         agent, now = self.agent, self.clock.now()
         state = agent.state
-        if state in (UavState.DELIVER, UavState.PREPARE) and not self._airborne():
+        if state in (UavState.DELIVER, UavState.PREPARE) and not self.airborne():
             agent.scrub(now)  # never left the FC
             self.mission_failures["takeoff:error"] += 1
             self.current_order = None
@@ -471,7 +474,7 @@ class AgentService:
         self._changed()
         await self._landing(check_modes=False)
 
-    def _airborne(self) -> bool:
+    def airborne(self) -> bool:
         """In the air, by the landed state or the altitude (an unknown landed state counts
         as in the air only when armed)."""
         st, p = self.vehicle.status, self.vehicle.position
@@ -492,7 +495,7 @@ class AgentService:
             journal = self.read_journal()
             if journal is not None:
                 self._resume_clock(journal)
-            if journal is not None or self._airborne() or self.vehicle.status.armed:
+            if journal is not None or self.airborne() or self.vehicle.status.armed:
                 self._mission = tg.create_task(
                     self._guarded_resume(journal), name=f"fleet[uav-{self.uav_id:02d}].resume"
                 )
@@ -684,7 +687,7 @@ class AgentService:
         down away from the FC.
         """
         agent, v = self.agent, self.vehicle
-        airborne = self._airborne()
+        airborne = self.airborne()
         if airborne:
             await self._flight_rates()
         log.warning(
@@ -839,12 +842,42 @@ class AgentService:
         await self._rates(self.ground_rates_hz)
 
     async def _rates(self, rates: tuple[float, float]) -> None:
-        v = self.vehicle
-        with contextlib.suppress(LinkError):
-            await v.set_telemetry_rate("battery", rates[0])
-            await v.set_telemetry_rate("position", rates[1])
-        with contextlib.suppress(LinkError, ValueError):
-            await v.set_telemetry_rate("status", rates[1])
+        """Ask for ``(battery, position)`` Hz (the status at the position's rate). A request
+        no try of which was answered (a lossy link) is sent again in the background, every
+        :data:`RATE_RETRY_S` wall seconds, until it is or other rates are asked for: a
+        flight at the ground's rates would see its position once per 300 sim s at 300x."""
+        self._rates_wanted += 1
+        wanted = self._rates_wanted
+        left = await self._send_rates(
+            wanted, [("battery", rates[0]), ("position", rates[1]), ("status", rates[1])]
+        )
+        if left and self._tg is not None:
+            self._tg.create_task(
+                self._retry_rates(wanted, left), name=f"fleet[uav-{self.uav_id:02d}].rates"
+            )
+
+    async def _send_rates(
+        self, wanted: int, requests: list[tuple[str, float]]
+    ) -> list[tuple[str, float]]:
+        """Send ``requests`` while they are the rates wanted; return the ones that timed
+        out (a refusal is final)."""
+        timed_out = []
+        for kind, rate in requests:
+            if wanted != self._rates_wanted:
+                return []  # other rates were asked for since
+            try:
+                await self.vehicle.set_telemetry_rate(kind, rate)
+            except LinkTimeout:
+                timed_out.append((kind, rate))
+            except (LinkError, ValueError) as exc:  # refused, or a kind it does not know
+                log.debug("UAV %d: no %s rate of %s Hz: %s", self.uav_id, kind, rate, exc)
+        return timed_out
+
+    async def _retry_rates(self, wanted: int, left: list[tuple[str, float]]) -> None:
+        while left and wanted == self._rates_wanted:
+            log.warning("UAV %d: telemetry rate requests unanswered: %s", self.uav_id, left)
+            await asyncio.sleep(RATE_RETRY_S)
+            left = await self._send_rates(wanted, left)
 
     async def _take_off(self, award: Award) -> MissionEvent:
         """Arm and climb to the cruise altitude; the goto waits until the vehicle is there
@@ -1193,7 +1226,7 @@ class AgentService:
     async def _make_safe(self) -> None:
         """After a failed take-off at the FC: on the ground and disarmed."""
         v = self.vehicle
-        if self._airborne():
+        if self.airborne():
             try:
                 await v.land()
             except LinkError:
