@@ -106,19 +106,24 @@ class Harness:
         return self.fc.fc.records[oid]
 
 
-def make_fc(bus: InProcessBus, clock: StepClock, store: OrderStore | None = None) -> FcService:
+def make_fc(
+    bus: InProcessBus, clock: StepClock, store: OrderStore | None = None, **kw: Any
+) -> FcService:
     return FcService(
         FulfilmentCentre(WinnerRule.HIGHEST),
         bus,
         clock,
-        schedule=_EMPTY,
-        horizon_s=1e7,
         store=store,
         roster=range(UAVS),
-        bid_window_s=5.0,
-        uav_timeout_s=60.0,
-        distance_range_m=(1000.0, 6000.0),
-        mass_range_kg=(0.0, 5.0),
+        **{
+            "schedule": _EMPTY,
+            "horizon_s": 1e7,
+            "bid_window_s": 5.0,
+            "uav_timeout_s": 60.0,
+            "distance_range_m": (1000.0, 6000.0),
+            "mass_range_kg": (0.0, 5.0),
+            **kw,
+        },
     )
 
 
@@ -191,6 +196,28 @@ async def test_a_uav_cannot_claim_to_be_missing(h: Harness) -> None:
     await h.status(0, UavState.MISSING, available=False)
     assert 0 not in h.fc.status
     assert h.fc.stats.dropped["invalid"] == 1
+
+
+# -- the end of the run ---------------------------------------------------------------
+
+
+@pytest.mark.asyncio
+async def test_reports_on_their_way_at_the_horizon_count_and_later_ones_do_not() -> None:
+    """An agent's report stamped before the horizon may reach the FC after it (over MQTT,
+    a few ms): the FC still takes it while it drains; one stamped at or after the horizon
+    is not the run's (the split agent leaves it out of its own counts too)."""
+    bus, clock = InProcessBus(), StepClock()
+    h = Harness(bus, clock, make_fc(bus, clock, horizon_s=1000.0, drain_s=0.5))
+    early, late = await _won_by(h, 0), await _won_by(h, 1)
+    clock.t = 1000.0
+    run = asyncio.create_task(h.fc.run())
+    await asyncio.wait_for(h.fc.done.wait(), 10)  # at the horizon, still listening
+    await bus.publish(DeliveryReport(order_id=early, uav_id=0, outcome="delivered", time_s=990.0))
+    await bus.publish(DeliveryReport(order_id=late, uav_id=1, outcome="aborted", time_s=1000.0))
+    await asyncio.wait_for(run, 10)
+    assert h.rec(early).status is OrderStatus.DELIVERED
+    assert h.rec(late).status is OrderStatus.ALLOCATED and h.fc.stats.aborted == 0
+    assert h.fc.stats.dropped["after_horizon"] == 1
 
 
 # -- at least once --------------------------------------------------------------------

@@ -27,6 +27,8 @@ come twice, late or out of order, and any client with a broker account may send 
   its order goes back to the queue. If it comes back it is taken in again; its late
   ``delivered`` for that order counts only while nobody else holds the order, any other
   late report is dropped.
+- The run ends at the horizon: a report stamped later is dropped (``after_horizon``), one
+  stamped earlier that is still on its way is taken for ``drain_s`` wall seconds more.
 - The counters (aborted, lost, awards, reclaimed, rejected orders, dropped input) come from
   the store after a restart.
 
@@ -157,6 +159,9 @@ class FcService:
         For the missions' deadlines (:func:`~fleet_controller.core.fc.mission_bound_s`).
     mission_factor, mission_extra_s : float
         The deadline's margin: ``factor`` times the longest flight, plus ``extra_s``.
+    drain_s : float, default 0.5
+        Wall seconds the FC still takes input after the horizon: the reports of what
+        happened before it that were on their way (no new task is announced).
     """
 
     def __init__(
@@ -177,6 +182,7 @@ class FcService:
         energy_params: energy.EnergyParams = energy.DEFAULT_PARAMS,
         mission_factor: float = 1.5,
         mission_extra_s: float = 300.0,
+        drain_s: float = 0.5,
     ) -> None:
         self.fc = fc
         self.bus = bus
@@ -193,6 +199,7 @@ class FcService:
         self.energy_params = energy_params
         self.mission_factor = mission_factor
         self.mission_extra_s = mission_extra_s
+        self.drain_s = drain_s
         self.stats = FcStats()
         self.next_generated = 0
         self.next_submitted_id = FIRST_SUBMITTED_ID
@@ -614,6 +621,9 @@ class FcService:
         if not self._known(uid, r):
             return
         self._heard(uid)
+        if r.time_s >= self.horizon_s:  # after the run (the agent counts it so too)
+            self._drop("after_horizon", f"{r!r}")
+            return
         if r.outcome is Outcome.LOST:
             self._on_lost(r)
             return
@@ -815,6 +825,8 @@ class FcService:
                 async with asyncio.TaskGroup() as tg:
                     listener = tg.create_task(self._listen(sub), name="fleet[fc].listen_loop")
                     await tg.create_task(self._advertise(), name="fleet[fc].advertise_loop")
+                    # what happened before the horizon and is still on its way counts
+                    await asyncio.sleep(self.drain_s)
                     listener.cancel()
         finally:
             with contextlib.suppress(Exception):  # best effort: the counts are also saved live

@@ -42,7 +42,7 @@ from fleet_controller.core.messages import UavState
 from fleet_controller.core.metrics import summarize
 from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule
 from fleet_controller.core.validation import check_number
-from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, LandedState, Vehicle
+from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, Vehicle
 from fleet_controller.runtime.agent_service import AgentService
 from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fc_service import FcService
@@ -454,6 +454,10 @@ async def _open_fleet(
                 distance_range_m=(sim.distance_min_m, sim.distance_max_m),
                 home=_fc_home(config, vehicles),
                 energy_params=sim.energy,
+                # with the agents elsewhere, reports stamped before the horizon may still
+                # be on their way; with them here they are queued (and the agents, which
+                # stop after the FC, would fly on meanwhile)
+                drain_s=0.0 if ids else 0.5,
             )
             if resumed:
                 log.warning("resumed %d orders at sim %.0f s", len(fc_core.records), clock.now())
@@ -693,30 +697,25 @@ async def check_vehicle_clocks(vehicles: list[Vehicle], speedup: float) -> list[
     return rates
 
 
+_FLYING = (UavState.DELIVER, UavState.RETURN)
+
+
 async def bring_home(run: LiveRun) -> None:
     """Nothing is left mid-air silently: RTL every airborne vehicle and wait for it.
 
     Waits at most ``config.land_timeout_s`` wall seconds (on the run's clock); what is
     still in the air then is named in ``run.airborne_at_end``.
     """
-    flying = [
-        s
-        for s in run.agents
-        if s.agent.state in (UavState.DELIVER, UavState.RETURN)
-        or s.vehicle.status.landed is not LandedState.ON_GROUND
-    ]
+    # a disarmed vehicle whose landed state never came (a stream request lost) is not
+    # flying: sent RTL, it would switch mode on the ground and be waited for in vain
+    flying = [s for s in run.agents if s.agent.state in _FLYING or s.airborne()]
     for s in flying:
         with contextlib.suppress(LinkError):
             await s.vehicle.return_to_launch()
     clock = run.clock or ScaledClock(1.0)
     deadline = clock.now() + run.config.land_timeout_s * clock.speedup
     while flying and clock.now() < deadline:
-        flying = [
-            s
-            for s in flying
-            if s.vehicle.status.landed is not LandedState.ON_GROUND
-            and not s.vehicle.status.emergency
-        ]
+        flying = [s for s in flying if s.airborne() and not s.vehicle.status.emergency]
         if flying:
             await clock.sleep_until(clock.now() + 0.1 * clock.speedup)
     run.airborne_at_end = [s.uav_id for s in flying]

@@ -33,8 +33,9 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import math
 import time
-from collections import deque
+from collections import Counter, deque
 from typing import Any
 
 from fleet_controller.core.config import SimConfig
@@ -116,6 +117,10 @@ class SplitAgentService(AgentService):
         self.synced = False
         self.recent_reports: deque[DeliveryReport] = deque(maxlen=8)
         self._last_task_id: int | None = None
+        #: the FC's horizon (sim s): outcomes stamped from then on are not the run's
+        self.horizon_s = math.inf
+        #: deliveries and aborts reported at or after the horizon (the FC drops them)
+        self.after_horizon: Counter[str] = Counter()
 
     def sync_clock(self, fc_time_s: float) -> None:
         """Align the clock with an FC sim time seen now (only while waiting at the FC)."""
@@ -142,6 +147,8 @@ class SplitAgentService(AgentService):
         self.shift_vehicle_offset(delta)
 
     async def _report(self, order_id: int, outcome: str, t: float, reason: str = "") -> None:
+        if t >= self.horizon_s and outcome in ("delivered", "aborted"):
+            self.after_horizon[outcome] += 1
         self.recent_reports.append(
             DeliveryReport(
                 order_id=order_id, uav_id=self.uav_id, outcome=outcome, time_s=t, reason=reason
@@ -214,16 +221,21 @@ async def run_agent(
         agent_class=SplitAgentService,
         before_close=hand_back,
     ) as run:
+        service = run.agents[0]
+        assert isinstance(service, SplitAgentService)
+        service.horizon_s = config.horizon_s
         if on_start is not None:
             on_start(run)
         await run.wait(stop)
-    agent = run.agents[0].agent
+    agent, late = service.agent, service.after_horizon
     return {
         "uav_id": uav_id,
-        "delivered": agent.delivered_count,
-        # as the FC counts them: every attempt that turned back; ``failed`` of those, the
-        # ones that failed (not for lack of energy)
-        "aborted": agent.aborted_count + agent.failed_count,
+        # as the FC counts them: the outcomes stamped before the horizon (``--hours``),
+        # every attempt that turned back an abort; ``failed`` of those, the ones that
+        # failed (not for lack of energy); ``after_horizon``, what came later
+        "delivered": agent.delivered_count - late["delivered"],
+        "aborted": agent.aborted_count + agent.failed_count - late["aborted"],
+        "after_horizon": {"delivered": late["delivered"], "aborted": late["aborted"]},
         "failed": agent.failed_count,
         "state": agent.state.value,
         "airborne_at_end": run.airborne_at_end,
