@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fleet_controller.core.agent import UavAgent, UavState
-from fleet_controller.core.auction import WinnerRule, select_winner
+from fleet_controller.core.auction import WinnerRule, best_immediate, select_winner
 from fleet_controller.core.errors import InvalidTransition
 from fleet_controller.core.fc import FulfilmentCentre
 from fleet_controller.core.messages import (
@@ -33,6 +33,22 @@ def test_most_confident_and_highest() -> None:
     assert select_winner(bids(0.9, 0.2, 0.9), WinnerRule.MOST_CONFIDENT).uav_id == 2
     assert select_winner(bids(80, 95, 95), WinnerRule.HIGHEST).uav_id == 2
     assert select_winner([], WinnerRule.HIGHEST) is None
+
+
+def test_best_immediate_ranks_pairs_as_select_winner_ranks_bids() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        n = int(rng.integers(1, 8))
+        ids = rng.permutation(12)[:n].tolist()
+        # few distinct values, so that ties (and 0.0 against -0.0) are common
+        values = rng.choice([-0.0, 0.0, 0.25, 0.5, 1.0], n).tolist()
+        msgs = [Bid(task_id=1, uav_id=u, value=v) for u, v in zip(ids, values, strict=True)]
+        for rule in WinnerRule:
+            won = select_winner(msgs, rule)
+            assert won is not None
+            value, uav = best_immediate(list(zip(values, ids, strict=True)), rule)
+            assert uav == won.uav_id
+            assert repr(value) == repr(won.value)
 
 
 def test_reservations_only_win_without_immediate_bids() -> None:

@@ -12,7 +12,7 @@ from enum import StrEnum
 
 from fleet_controller.core.messages import Bid, BidKind
 
-__all__ = ["WinnerRule", "select_winner"]
+__all__ = ["WinnerRule", "best_immediate", "select_winner"]
 
 
 class WinnerRule(StrEnum):
@@ -46,3 +46,16 @@ def select_winner(bids: Sequence[Bid], rule: WinnerRule) -> Bid | None:
     if reservations:
         return min(reservations, key=lambda b: (b.value, -b.uav_id))
     return None
+
+
+def best_immediate(bids: Sequence[tuple[float, int]], rule: WinnerRule) -> tuple[float, int]:
+    """:func:`select_winner`'s choice among immediate bids given as ``(value, uav_id)``
+    pairs (at least one, with finite values and distinct UAV ids): the same ranking, ties to the highest id.
+
+    For a driver that computes its UAVs' bids itself and so need not build a validated
+    :class:`Bid` message for each one (the fast simulator's auctions).
+    """
+    if rule is WinnerRule.LEAST_CONFIDENT:  # min by (value, -uav_id)
+        value, neg_id = min([(v, -u) for v, u in bids])
+        return value, -neg_id
+    return max(bids)  # max by (value, uav_id)

@@ -46,10 +46,11 @@ import numpy as np
 
 import energy
 from fleet_controller.core.agent import UavAgent
+from fleet_controller.core.auction import best_immediate
 from fleet_controller.core.config import WEEK_S, SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.fc import FulfilmentCentre
-from fleet_controller.core.messages import Bid, BidKind
+from fleet_controller.core.messages import Bid, BidKind, UavState
 from fleet_controller.core.metrics import n_weeks, summarize
 from fleet_controller.core.orders import Order
 from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
@@ -83,6 +84,10 @@ _BELOW_FULL = math.nextafter(100.0, 0.0)
 _CHUNK = 64
 
 _NO_EVENT = (math.inf, 0, -1, 0)
+
+#: A learned policy as the auction computes its bids (Simulation._score_terms):
+#: (mu_d, sigma_d, w_d, mu_m, sigma_m, w_m, mu_soc, sigma_soc, w_soc, intercept, ||w||).
+_ScoreTerms = tuple[float, float, float, float, float, float, float, float, float, float, float]
 _RESERVATION = BidKind.RESERVATION.value
 
 
@@ -238,6 +243,10 @@ class Simulation:
         self._soc0_arr = np.full(n, 100.0)
         self._t0_arr = np.zeros(n)
         self._stale_lines: set[int] = set()  # rows to reread (a refresh: landed, or start)
+        # What an auction needs to compute the bid of each UAV with a learned policy itself
+        # (_score_terms), instead of asking its agent for a validated Bid message; None:
+        # ask the agent. Read again whenever the UAV starts waiting (it learns in flight).
+        self._terms: list[_ScoreTerms | None] = [None] * n
         self._started: float | None = None
         self._week_ends: list[float] = []
         self._wk = 0
@@ -418,6 +427,7 @@ class Simulation:
         UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
+        self._terms[i] = self._score_terms(i)
         self._closing.pop(i, None)
         self._closers.discard(i)
         agent = self.agents[i]
@@ -683,10 +693,15 @@ class Simulation:
         if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta, tb = self._ta[:, task.order_id].tolist(), self._tb[:, task.order_id].tolist()
             waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
-        bids: list[Bid] = []
+        # The immediate bids as (value, UAV) pairs, and the other bids (reservations) as
+        # the agents place them; the FC gets the winning bid alone (the others cannot win).
+        now: list[tuple[float, int]] = []
+        later: list[Bid] = []
         socs: dict[int, float] = {}
         observe = self._observe if self._q > 0 else None
         agents, soc0, t0, tau, exp = self.agents, self._soc0, self._t0, self._tau_c, math.exp
+        terms_of = self._terms
+        d, m = task.distance_m, task.mass_kg
         for i in waiting:
             head = 100.0 - soc0[i]  # _soc_at_fc(i, t), inline
             soc = 100.0 - head * exp(-(t - t0[i]) / tau)
@@ -695,9 +710,33 @@ class Simulation:
             if observe is not None:
                 soc = observe(soc)
             socs[i] = soc
-            bid = agents[i].consider(task, soc)
+            agent = agents[i]
+            terms = terms_of[i]
+            if terms is not None:
+                # UavAgent.consider for a LinearSvmPolicy, inline: LinearSvmPolicy.bid's
+                # arithmetic in the same order (the same floats), without building a
+                # BidDecision and a Bid for each of the tens of thousands of bids a trial.
+                mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, b, norm = terms
+                assert agent.state is UavState.WAIT  # every UAV in _wait is
+                f = (d - mu0) / sg0 * w0 + (m - mu1) / sg1 * w1 + (soc - mu2) / sg2 * w2 + b
+                if not f < 0.0:
+                    rng = agent.random_bids
+                    now.append((f / norm if rng is None else float(rng.random()), i))
+                    continue
+                if not agent.reservations:
+                    continue
+            bid = agent.consider(task, soc)  # the general case (and reservation bids)
             if bid is not None:
-                bids.append(bid)
+                if bid.kind is BidKind.NOW:
+                    now.append((bid.value, i))
+                else:
+                    later.append(bid)
+        if now:  # select_winner: the immediate bids first, by the FC's rule
+            value, w = best_immediate(now, self.fc.rule)
+            winner = Bid(task_id=task.task_id, uav_id=w, value=value, soc_percent=socs[w])
+            bids = [winner]
+        else:
+            bids = later
         award = self.fc.resolve(task, bids)
         if award is None:
             return
@@ -708,7 +747,8 @@ class Simulation:
         winner = next(b for b in bids if b.uav_id == w)
         agent = self.agents[w]
         if self.record_events:
-            self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
+            n_bids = len(now) + len(later)
+            self._log(t, "award", w, award.order_id, (n_bids, round(winner.value, 12)))
         self._leave(w)
         if award.kind == _RESERVATION:
             agent.won(award, socs[w], t, wait_s=winner.value)
@@ -716,6 +756,16 @@ class Simulation:
         else:
             agent.won(award, socs[w], t)
             self._take_off(w, t)
+
+    def _score_terms(self, i: int) -> _ScoreTerms | None:
+        """What :meth:`_auction` needs to compute UAV ``i``'s bid itself: its learned
+        policy's scaler, weights, intercept and norm (``None``: another policy)."""
+        pol = self.agents[i].policy
+        if type(pol) is not LinearSvmPolicy:  # (a subclass may bid otherwise)
+            return None
+        (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
+        w0, w1, w2 = pol.coef_.tolist()
+        return (mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, pol.intercept_, pol.weight_norm)
 
     def _schedule_reservation_check(self, i: int, t: float) -> None:
         period = self._period
