@@ -50,7 +50,8 @@ def select_winner(bids: Sequence[Bid], rule: WinnerRule) -> Bid | None:
 
 def best_immediate(bids: Sequence[tuple[float, int]], rule: WinnerRule) -> tuple[float, int]:
     """:func:`select_winner`'s choice among immediate bids given as ``(value, uav_id)``
-    pairs (at least one, with finite values and distinct UAV ids): the same ranking, ties to the highest id.
+    pairs (at least one, with finite values and distinct UAV ids): the same ranking, ties
+    to the highest id.
 
     For a driver that computes its UAVs' bids itself and so need not build a validated
     :class:`Bid` message for each one (the fast simulator's auctions).

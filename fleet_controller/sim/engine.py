@@ -50,7 +50,7 @@ from fleet_controller.core.auction import best_immediate
 from fleet_controller.core.config import WEEK_S, SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.fc import FulfilmentCentre
-from fleet_controller.core.messages import Bid, BidKind, UavState
+from fleet_controller.core.messages import Bid, BidKind
 from fleet_controller.core.metrics import n_weeks, summarize
 from fleet_controller.core.orders import Order
 from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
@@ -316,14 +316,16 @@ class Simulation:
         computed in place)."""
         s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
         lo_w = lo - _SOC_EPS
-        ta = 100.0 - lo_w
+        never = lo >= 100.0
+        now = lo_w <= s0
+        ta = np.subtract(100.0, lo_w, out=lo_w)  # (lo_w is not needed any more)
         with np.errstate(divide="ignore", invalid="ignore"):
             np.divide(100.0 - s0, ta, out=ta)
             np.log(ta, out=ta)
         ta *= tau
         ta += t0
-        np.putmask(ta, lo >= 100.0, np.inf)
-        np.putmask(ta, lo_w <= s0, -np.inf)
+        np.putmask(ta, never, np.inf)
+        np.putmask(ta, now, -np.inf)
         return ta
 
     def _time_reaching_one(self, i: int, lo: float) -> float:
@@ -351,10 +353,16 @@ class Simulation:
         if scaled is None:
             scaled = (self._dist - mu0) / sg0, (self._mass - mu1) / sg1
             self._scaled[(mu0, sg0, mu1, sg1)] = scaled
-        a = scaled[0][ids] * w0
-        a += scaled[1][ids] * w1
+        # LinearSvmPolicy.soc_window, mu2 - (d~ w0 + m~ w1 + b) * sg2 / w2, in place
+        a = scaled[0][ids]
+        a *= w0
+        m = scaled[1][ids]
+        m *= w1
+        a += m
         a += pol.intercept_
-        lo = mu2 - a * sg2 / w2  # LinearSvmPolicy.soc_window
+        a *= sg2
+        a /= w2
+        lo = np.subtract(mu2, a, out=a)
         if agent.reservations:
             np.putmask(lo, lo < 100.0, -np.inf)
         q = self._q
@@ -487,7 +495,8 @@ class Simulation:
             if ea.size:
                 qa = self._qa[: ea.size]
                 sooner = ea < qa
-                if sooner.any():  # rare: a UAV that lands has less charge than those waiting
+                # rare: a UAV that lands has less charge than those waiting
+                if np.count_nonzero(sooner):
                     qa[sooner] = ea[sooner]
                     self._hit = None
             if i in self._closing or i in self._closers:
@@ -691,8 +700,12 @@ class Simulation:
         if task is None:
             return
         if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
-            ta, tb = self._ta[:, task.order_id].tolist(), self._tb[:, task.order_id].tolist()
-            waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
+            ta = self._ta[:, task.order_id].tolist()
+            if self._tb_used:
+                tb = self._tb[:, task.order_id].tolist()
+                waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
+            else:  # every window stays open
+                waiting = [i for i in waiting if ta[i] <= t]
         # The immediate bids as (value, UAV) pairs, and the other bids (reservations) as
         # the agents place them; the FC gets the winning bid alone (the others cannot win).
         now: list[tuple[float, int]] = []
@@ -716,8 +729,8 @@ class Simulation:
                 # UavAgent.consider for a LinearSvmPolicy, inline: LinearSvmPolicy.bid's
                 # arithmetic in the same order (the same floats), without building a
                 # BidDecision and a Bid for each of the tens of thousands of bids a trial.
+                # (every UAV in _wait is in WAIT, where consider would check it)
                 mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, b, norm = terms
-                assert agent.state is UavState.WAIT  # every UAV in _wait is
                 f = (d - mu0) / sg0 * w0 + (m - mu1) / sg1 * w1 + (soc - mu2) / sg2 * w2 + b
                 if not f < 0.0:
                     rng = agent.random_bids
