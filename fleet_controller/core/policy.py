@@ -160,6 +160,7 @@ class LinearSvmPolicy:
         "t_",
         "task_bounds",
     )
+    _coef: NDArray[np.float64] | None  # None: not built since the last update (coef_)
 
     def __init__(
         self,
@@ -211,7 +212,15 @@ class LinearSvmPolicy:
     @property
     def coef_(self) -> NDArray[np.float64]:
         """``w`` on the standardised features (shape (3,))."""
-        return self._coef
+        coef = self._coef
+        if coef is None:  # built when first asked for after an update (see _set_w)
+            coef = self._coef = np.array(self._w)
+        return coef
+
+    @property
+    def weights(self) -> tuple[float, float, float]:
+        """``w`` as three Python floats: :attr:`coef_`'s values, as :meth:`bid` uses them."""
+        return self._w
 
     @coef_.setter
     def coef_(self, value: ArrayLike) -> None:
@@ -226,8 +235,9 @@ class LinearSvmPolicy:
         self._norm = n if n > 0 else 1.0
 
     def _set_w(self, w0: float, w1: float, w2: float) -> None:
-        """:meth:`_set_coef` from three floats."""
-        self._coef = np.array((w0, w1, w2))
+        """:meth:`_set_coef` from three floats (``coef_`` is built when next asked for: a
+        UAV learns once a flight, and deciding needs only the floats)."""
+        self._coef = None
         self._w = (w0, w1, w2)
         n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         self._norm = n if n > 0 else 1.0

@@ -178,6 +178,8 @@ class Simulation:
             )
         self.soh = np.asarray(start.soh, dtype=float) if start is not None else fleet_soh(config)
         self._soh = [float(v) for v in self.soh]
+        # each UAV's discharge rate flying empty (every return after a delivery), once known
+        self._rate_empty: list[float | None] = [None] * n
         self.agents = build_agents(config, self.soh, start=start)
         self._acc_rng = np.random.default_rng(seeds[5])
 
@@ -345,7 +347,7 @@ class Simulation:
         pol = agent.policy
         if not isinstance(pol, LinearSvmPolicy):
             return None
-        w0, w1, w2 = pol.coef_.tolist()
+        w0, w1, w2 = pol.weights
         if not w2 > 0:
             return None
         (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
@@ -777,7 +779,7 @@ class Simulation:
         if type(pol) is not LinearSvmPolicy:  # (a subclass may bid otherwise)
             return None
         (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
-        w0, w1, w2 = pol.coef_.tolist()
+        w0, w1, w2 = pol.weights
         return (mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, pol.intercept_, pol.weight_norm)
 
     def _schedule_reservation_check(self, i: int, t: float) -> None:
@@ -830,7 +832,12 @@ class Simulation:
     def _leg_home(self, i: int, t: float, soc: float, dist_m: float, payload_kg: float) -> None:
         p = self.params
         back = max(dist_m - self.cfg.fc_radius_m, 0.0)
-        rate = float(energy.discharge_rate_pct_s(payload_kg, self._soh[i], p))
+        empty = payload_kg == 0.0
+        rate = self._rate_empty[i] if empty else None
+        if rate is None:
+            rate = float(energy.discharge_rate_pct_s(payload_kg, self._soh[i], p))
+            if empty:
+                self._rate_empty[i] = rate
         dt = back / p.speed_m_s
         soc_end = soc - rate * dt
         # With xi = 0.5 and no FC radius an abort return lands with exactly 0 %: the
