@@ -160,13 +160,15 @@ class Simulation:
         sched = order_schedule(config) if schedule is None else schedule
         self._arrival, self._dist, self._mass, self._bearing = sched
         self._n_orders = n_orders = sched[0].size
+        # (each column as Python floats at once: the values float(column[k]) gives)
+        arrival, dist, mass, bearing = (np.asarray(c, dtype=float).tolist() for c in sched)
         self._orders = [
             Order(
                 order_id=k,
-                arrival_s=float(sched[0][k]),
-                distance_m=float(sched[1][k]),
-                mass_kg=float(sched[2][k]),
-                bearing_deg=float(sched[3][k]),
+                arrival_s=arrival[k],
+                distance_m=dist[k],
+                mass_kg=mass[k],
+                bearing_deg=bearing[k],
             )
             for k in range(n_orders)
         ]
@@ -531,9 +533,9 @@ class Simulation:
             if not redo.size:
                 return
             if self._n_general:  # over the other waiting UAVs
-                starts = np.take(self._ea, qids[redo], axis=1)
+                starts = self._ea.take(qids[redo], axis=1)
                 np.maximum(starts, self._wfloor[:, None], out=starts)
-                qa[redo] = starts.min(axis=0)
+                qa[redo] = np.minimum.reduce(starts, axis=0)  # (starts.min(axis=0))
             else:
                 qa[redo] = np.inf
 
@@ -550,7 +552,10 @@ class Simulation:
             self._qa[q + 1 : n] = self._qa[q : n - 1]
         self._qids[q] = oid
         general = self._n_general
-        self._qa[q] = np.maximum(self._ea[:, oid], self._wfloor).min() if general else np.inf
+        # (np.minimum.reduce is .min() without its Python wrapper: this runs per order)
+        self._qa[q] = (
+            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor)) if general else np.inf
+        )
         if self._hit is None:
             return
         if self._closers or self._closing:
@@ -629,7 +634,7 @@ class Simulation:
             return k0
         start = min(self._uniform.values()) if self._uniform else math.inf
         if self._n_general:
-            start = min(start, float(self._qa[:n].min()))
+            start = min(start, float(np.minimum.reduce(self._qa[:n])))
         return self._uniform_first(k0, start)
 
     def _uniform_first(self, k0: int, start: float) -> float:
@@ -759,7 +764,7 @@ class Simulation:
         self._out.add(award.order_id)
         self.auctions += 1
         w = award.uav_id
-        winner = next(b for b in bids if b.uav_id == w)
+        winner = bids[0] if len(bids) == 1 else next(b for b in bids if b.uav_id == w)
         agent = self.agents[w]
         if self.record_events:
             n_bids = len(now) + len(later)
