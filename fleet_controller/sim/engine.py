@@ -229,6 +229,7 @@ class Simulation:
         # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
+        self._n_q = 0  # the queue's length, as of the last _queued or _dequeued
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
         # Slots the FC cursor still has to skip: applied before the queue is next read or
         # changed (skipping a then b slots of the same queue is skipping a + b).
@@ -457,7 +458,7 @@ class Simulation:
             return start
         end = min(self._n_orders, self._next_order + _CHUNK)
         self._chunk[i] = _CHUNK
-        n = len(self.fc.queue)
+        n = self._n_q
         parts = [self._qids[:n]]
         if self._out:
             parts.append(np.fromiter(self._out, dtype=np.intp, count=len(self._out)))
@@ -523,7 +524,7 @@ class Simulation:
             return
         self._wfloor[i] = np.inf
         self._n_general -= 1
-        n = len(self.fc.queue)
+        n = self._n_q
         if n:
             qa = self._qa[:n]
             qids = self._qids[:n]
@@ -543,7 +544,7 @@ class Simulation:
         """``oid`` just joined the FC's queue (arrived, or back): index it."""
         queue = self.fc.queue
         q = queue.position(oid)
-        n = len(queue)
+        n = self._n_q = len(queue)
         if n > self._qids.size:
             self._qids = np.concatenate((self._qids, np.zeros(n, dtype=np.intp)))
             self._qa = np.concatenate((self._qa, np.zeros(n)))
@@ -569,7 +570,7 @@ class Simulation:
 
     def _dequeued(self, q: int) -> None:
         """The order at position ``q`` of the queue just left it."""
-        n = len(self.fc.queue)
+        n = self._n_q = len(self.fc.queue)
         self._qids[q:n] = self._qids[q + 1 : n + 1]
         self._qa[q:n] = self._qa[q + 1 : n + 1]
         self._hit = None
@@ -671,7 +672,7 @@ class Simulation:
         if m <= 0:
             return None
         waiting = self._wait
-        n = len(self.fc.queue)
+        n = self._n_q
         if not waiting or n == 0:  # rule (i) or nothing to advertise: the cursor stays
             self._next_tick = k_end
             return None
