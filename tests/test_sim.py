@@ -37,6 +37,27 @@ def test_event_driven_equals_two_second_reference(strategy: str, preset: str) ->
         assert fm == sm
 
 
+@pytest.mark.parametrize("preset", ["paper", "authors"])
+@pytest.mark.parametrize("strategy", ["least-confident", "most-confident", "random", "reservation"])
+def test_auctions_bid_as_the_agents_would(strategy: str, preset: str) -> None:
+    """An auction that computes the learned policies' bids itself runs exactly as one that
+    asks every agent (UavAgent.consider) for a Bid message."""
+    cfg = SimConfig.from_mapping(
+        {"strategy": strategy, "seed": 3, "weeks": 2 * DAY, "tau_min": 10.0, "uavs": 10},
+        preset=preset,
+    )
+    fast = Simulation(cfg, record_events=True)
+    asks = Simulation(cfg, record_events=True)
+    asks._score_terms = lambda i: None  # type: ignore[method-assign]
+    fr, ar = fast.run(), asks.run()
+    assert sum(e[1] == "award" for e in fr.events) > 50
+    assert fr.events == ar.events
+    assert fr.policies == ar.policies
+    fm, am = dict(fr.metrics), dict(ar.metrics)
+    fm.pop("wall_s"), am.pop("wall_s")
+    assert fm == am
+
+
 def test_reference_agrees_under_a_growing_backlog() -> None:
     """High load: long queues, whole cycles without bids, UAVs charging for hours."""
     cfg = SimConfig(strategy="least-confident", seed=5, weeks=1.5 * DAY, tau_min=3.0, uavs=10)

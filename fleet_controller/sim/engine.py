@@ -26,10 +26,19 @@ A search is a few vector operations over the queue, and a landing computes the U
 windows for the whole queue at once: no Python loop over the queue, and none over the
 fleet but the one that asks the UAVs inside their windows at an auction.
 
+At an auction the simulator computes the bid of each UAV with a learned policy itself, with
+:meth:`~fleet_controller.core.policy.LinearSvmPolicy.bid`'s arithmetic in the same order
+(so the same floats), picks the best immediate bid by the FC's rule
+(:func:`~fleet_controller.core.auction.best_immediate`) and hands the FC that bid alone:
+it builds one validated :class:`~fleet_controller.core.messages.Bid` an auction instead of
+one for every UAV asked. Other policies, and reservation bids, go through
+:meth:`~fleet_controller.core.agent.UavAgent.consider` as in the runtime.
+
 ``Simulation(config, skip_idle=False)`` is the plain reference: it visits every slot and
 asks every UAV at the FC, as a 2-s tick loop would. Both modes produce identical event
 logs (a test checks this), and candidate slots found by the fast path are always confirmed
-by asking the agents themselves, so the shortcut can only skip slots where nobody bids.
+by the UAVs' own bid rule (asking the agents, or their learned policies' arithmetic as
+above), so the shortcut can only skip slots where nobody bids.
 """
 
 from __future__ import annotations
@@ -84,11 +93,11 @@ _BELOW_FULL = math.nextafter(100.0, 0.0)
 _CHUNK = 64
 
 _NO_EVENT = (math.inf, 0, -1, 0)
+_RESERVATION = BidKind.RESERVATION.value
 
 #: A learned policy as the auction computes its bids (Simulation._score_terms):
 #: (mu_d, sigma_d, w_d, mu_m, sigma_m, w_m, mu_soc, sigma_soc, w_soc, intercept, ||w||).
 _ScoreTerms = tuple[float, float, float, float, float, float, float, float, float, float, float]
-_RESERVATION = BidKind.RESERVATION.value
 
 
 @dataclass(slots=True)
