@@ -26,10 +26,19 @@ A search is a few vector operations over the queue, and a landing computes the U
 windows for the whole queue at once: no Python loop over the queue, and none over the
 fleet but the one that asks the UAVs inside their windows at an auction.
 
+At an auction the simulator computes the bid of each UAV with a learned policy itself, with
+:meth:`~fleet_controller.core.policy.LinearSvmPolicy.bid`'s arithmetic in the same order
+(so the same floats), picks the best immediate bid by the FC's rule
+(:func:`~fleet_controller.core.auction.best_immediate`) and hands the FC that bid alone:
+it builds one validated :class:`~fleet_controller.core.messages.Bid` an auction instead of
+one for every UAV asked. Other policies, and reservation bids, go through
+:meth:`~fleet_controller.core.agent.UavAgent.consider` as in the runtime.
+
 ``Simulation(config, skip_idle=False)`` is the plain reference: it visits every slot and
 asks every UAV at the FC, as a 2-s tick loop would. Both modes produce identical event
 logs (a test checks this), and candidate slots found by the fast path are always confirmed
-by asking the agents themselves, so the shortcut can only skip slots where nobody bids.
+by the UAVs' own bid rule (asking the agents, or their learned policies' arithmetic as
+above), so the shortcut can only skip slots where nobody bids.
 """
 
 from __future__ import annotations
@@ -46,6 +55,7 @@ import numpy as np
 
 import energy
 from fleet_controller.core.agent import UavAgent
+from fleet_controller.core.auction import best_immediate
 from fleet_controller.core.config import WEEK_S, SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.fc import FulfilmentCentre
@@ -84,6 +94,10 @@ _CHUNK = 64
 
 _NO_EVENT = (math.inf, 0, -1, 0)
 _RESERVATION = BidKind.RESERVATION.value
+
+#: A learned policy as the auction computes its bids (Simulation._score_terms):
+#: (mu_d, sigma_d, w_d, mu_m, sigma_m, w_m, mu_soc, sigma_soc, w_soc, intercept, ||w||).
+_ScoreTerms = tuple[float, float, float, float, float, float, float, float, float, float, float]
 
 
 @dataclass(slots=True)
@@ -155,13 +169,15 @@ class Simulation:
         sched = order_schedule(config) if schedule is None else schedule
         self._arrival, self._dist, self._mass, self._bearing = sched
         self._n_orders = n_orders = sched[0].size
+        # (each column as Python floats at once: the values float(column[k]) gives)
+        arrival, dist, mass, bearing = (np.asarray(c, dtype=float).tolist() for c in sched)
         self._orders = [
             Order(
                 order_id=k,
-                arrival_s=float(sched[0][k]),
-                distance_m=float(sched[1][k]),
-                mass_kg=float(sched[2][k]),
-                bearing_deg=float(sched[3][k]),
+                arrival_s=arrival[k],
+                distance_m=dist[k],
+                mass_kg=mass[k],
+                bearing_deg=bearing[k],
             )
             for k in range(n_orders)
         ]
@@ -173,6 +189,8 @@ class Simulation:
             )
         self.soh = np.asarray(start.soh, dtype=float) if start is not None else fleet_soh(config)
         self._soh = [float(v) for v in self.soh]
+        # each UAV's discharge rate flying empty (every return after a delivery), once known
+        self._rate_empty: list[float | None] = [None] * n
         self.agents = build_agents(config, self.soh, start=start)
         self._acc_rng = np.random.default_rng(seeds[5])
 
@@ -220,6 +238,7 @@ class Simulation:
         # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
+        self._n_q = 0  # the queue's length, as of the last _queued or _dequeued
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
         # Slots the FC cursor still has to skip: applied before the queue is next read or
         # changed (skipping a then b slots of the same queue is skipping a + b).
@@ -238,6 +257,10 @@ class Simulation:
         self._soc0_arr = np.full(n, 100.0)
         self._t0_arr = np.zeros(n)
         self._stale_lines: set[int] = set()  # rows to reread (a refresh: landed, or start)
+        # What an auction needs to compute the bid of each UAV with a learned policy itself
+        # (_score_terms), instead of asking its agent for a validated Bid message; None:
+        # ask the agent. Read again whenever the UAV starts waiting (it learns in flight).
+        self._terms: list[_ScoreTerms | None] = [None] * n
         self._started: float | None = None
         self._week_ends: list[float] = []
         self._wk = 0
@@ -307,14 +330,16 @@ class Simulation:
         computed in place)."""
         s0, t0, tau = self._soc0[i], self._t0[i], self._tau_c
         lo_w = lo - _SOC_EPS
-        ta = 100.0 - lo_w
+        never = lo >= 100.0
+        now = lo_w <= s0
+        ta = np.subtract(100.0, lo_w, out=lo_w)  # (lo_w is not needed any more)
         with np.errstate(divide="ignore", invalid="ignore"):
             np.divide(100.0 - s0, ta, out=ta)
             np.log(ta, out=ta)
         ta *= tau
         ta += t0
-        np.putmask(ta, lo >= 100.0, np.inf)
-        np.putmask(ta, lo_w <= s0, -np.inf)
+        np.putmask(ta, never, np.inf)
+        np.putmask(ta, now, -np.inf)
         return ta
 
     def _time_reaching_one(self, i: int, lo: float) -> float:
@@ -334,7 +359,7 @@ class Simulation:
         pol = agent.policy
         if not isinstance(pol, LinearSvmPolicy):
             return None
-        w0, w1, w2 = pol.coef_.tolist()
+        w0, w1, w2 = pol.weights
         if not w2 > 0:
             return None
         (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
@@ -342,10 +367,16 @@ class Simulation:
         if scaled is None:
             scaled = (self._dist - mu0) / sg0, (self._mass - mu1) / sg1
             self._scaled[(mu0, sg0, mu1, sg1)] = scaled
-        a = scaled[0][ids] * w0
-        a += scaled[1][ids] * w1
+        # LinearSvmPolicy.soc_window, mu2 - (d~ w0 + m~ w1 + b) * sg2 / w2, in place
+        a = scaled[0][ids]
+        a *= w0
+        m = scaled[1][ids]
+        m *= w1
+        a += m
         a += pol.intercept_
-        lo = mu2 - a * sg2 / w2  # LinearSvmPolicy.soc_window
+        a *= sg2
+        a /= w2
+        lo = np.subtract(mu2, a, out=a)
         if agent.reservations:
             np.putmask(lo, lo < 100.0, -np.inf)
         q = self._q
@@ -418,6 +449,7 @@ class Simulation:
         UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
+        self._terms[i] = self._score_terms(i)
         self._closing.pop(i, None)
         self._closers.discard(i)
         agent = self.agents[i]
@@ -435,7 +467,7 @@ class Simulation:
             return start
         end = min(self._n_orders, self._next_order + _CHUNK)
         self._chunk[i] = _CHUNK
-        n = len(self.fc.queue)
+        n = self._n_q
         parts = [self._qids[:n]]
         if self._out:
             parts.append(np.fromiter(self._out, dtype=np.intp, count=len(self._out)))
@@ -477,7 +509,8 @@ class Simulation:
             if ea.size:
                 qa = self._qa[: ea.size]
                 sooner = ea < qa
-                if sooner.any():  # rare: a UAV that lands has less charge than those waiting
+                # rare: a UAV that lands has less charge than those waiting
+                if np.count_nonzero(sooner):
                     qa[sooner] = ea[sooner]
                     self._hit = None
             if i in self._closing or i in self._closers:
@@ -500,7 +533,7 @@ class Simulation:
             return
         self._wfloor[i] = np.inf
         self._n_general -= 1
-        n = len(self.fc.queue)
+        n = self._n_q
         if n:
             qa = self._qa[:n]
             qids = self._qids[:n]
@@ -510,9 +543,9 @@ class Simulation:
             if not redo.size:
                 return
             if self._n_general:  # over the other waiting UAVs
-                starts = np.take(self._ea, qids[redo], axis=1)
+                starts = self._ea.take(qids[redo], axis=1)
                 np.maximum(starts, self._wfloor[:, None], out=starts)
-                qa[redo] = starts.min(axis=0)
+                qa[redo] = np.minimum.reduce(starts, axis=0)  # (starts.min(axis=0))
             else:
                 qa[redo] = np.inf
 
@@ -520,7 +553,7 @@ class Simulation:
         """``oid`` just joined the FC's queue (arrived, or back): index it."""
         queue = self.fc.queue
         q = queue.position(oid)
-        n = len(queue)
+        n = self._n_q = len(queue)
         if n > self._qids.size:
             self._qids = np.concatenate((self._qids, np.zeros(n, dtype=np.intp)))
             self._qa = np.concatenate((self._qa, np.zeros(n)))
@@ -529,7 +562,10 @@ class Simulation:
             self._qa[q + 1 : n] = self._qa[q : n - 1]
         self._qids[q] = oid
         general = self._n_general
-        self._qa[q] = np.maximum(self._ea[:, oid], self._wfloor).min() if general else np.inf
+        # (np.minimum.reduce is .min() without its Python wrapper: this runs per order)
+        self._qa[q] = (
+            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor)) if general else np.inf
+        )
         if self._hit is None:
             return
         if self._closers or self._closing:
@@ -543,7 +579,7 @@ class Simulation:
 
     def _dequeued(self, q: int) -> None:
         """The order at position ``q`` of the queue just left it."""
-        n = len(self.fc.queue)
+        n = self._n_q = len(self.fc.queue)
         self._qids[q:n] = self._qids[q + 1 : n + 1]
         self._qa[q:n] = self._qa[q + 1 : n + 1]
         self._hit = None
@@ -608,7 +644,7 @@ class Simulation:
             return k0
         start = min(self._uniform.values()) if self._uniform else math.inf
         if self._n_general:
-            start = min(start, float(self._qa[:n].min()))
+            start = min(start, float(np.minimum.reduce(self._qa[:n])))
         return self._uniform_first(k0, start)
 
     def _uniform_first(self, k0: int, start: float) -> float:
@@ -645,7 +681,7 @@ class Simulation:
         if m <= 0:
             return None
         waiting = self._wait
-        n = len(self.fc.queue)
+        n = self._n_q
         if not waiting or n == 0:  # rule (i) or nothing to advertise: the cursor stays
             self._next_tick = k_end
             return None
@@ -681,12 +717,21 @@ class Simulation:
         if task is None:
             return
         if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
-            ta, tb = self._ta[:, task.order_id].tolist(), self._tb[:, task.order_id].tolist()
-            waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
-        bids: list[Bid] = []
+            ta = self._ta[:, task.order_id].tolist()
+            if self._tb_used:
+                tb = self._tb[:, task.order_id].tolist()
+                waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
+            else:  # every window stays open
+                waiting = [i for i in waiting if ta[i] <= t]
+        # The immediate bids as (value, UAV) pairs, and the other bids (reservations) as
+        # the agents place them; the FC gets the winning bid alone (the others cannot win).
+        now: list[tuple[float, int]] = []
+        later: list[Bid] = []
         socs: dict[int, float] = {}
         observe = self._observe if self._q > 0 else None
         agents, soc0, t0, tau, exp = self.agents, self._soc0, self._t0, self._tau_c, math.exp
+        terms_of = self._terms
+        d, m = task.distance_m, task.mass_kg
         for i in waiting:
             head = 100.0 - soc0[i]  # _soc_at_fc(i, t), inline
             soc = 100.0 - head * exp(-(t - t0[i]) / tau)
@@ -695,9 +740,33 @@ class Simulation:
             if observe is not None:
                 soc = observe(soc)
             socs[i] = soc
-            bid = agents[i].consider(task, soc)
+            agent = agents[i]
+            terms = terms_of[i]
+            if terms is not None:
+                # UavAgent.consider for a LinearSvmPolicy, inline: LinearSvmPolicy.bid's
+                # arithmetic in the same order (the same floats), without building a
+                # BidDecision and a Bid for each of the tens of thousands of bids a trial.
+                # (every UAV in _wait is in WAIT, where consider would check it)
+                mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, b, norm = terms
+                f = (d - mu0) / sg0 * w0 + (m - mu1) / sg1 * w1 + (soc - mu2) / sg2 * w2 + b
+                if not f < 0.0:
+                    rng = agent.random_bids
+                    now.append((f / norm if rng is None else float(rng.random()), i))
+                    continue
+                if not agent.reservations:
+                    continue
+            bid = agent.consider(task, soc)  # the general case (and reservation bids)
             if bid is not None:
-                bids.append(bid)
+                if bid.kind is BidKind.NOW:
+                    now.append((bid.value, i))
+                else:
+                    later.append(bid)
+        if now:  # select_winner: the immediate bids first, by the FC's rule
+            value, w = best_immediate(now, self.fc.rule)
+            winner = Bid(task_id=task.task_id, uav_id=w, value=value, soc_percent=socs[w])
+            bids = [winner]
+        else:
+            bids = later
         award = self.fc.resolve(task, bids)
         if award is None:
             return
@@ -705,10 +774,11 @@ class Simulation:
         self._out.add(award.order_id)
         self.auctions += 1
         w = award.uav_id
-        winner = next(b for b in bids if b.uav_id == w)
+        winner = bids[0] if len(bids) == 1 else next(b for b in bids if b.uav_id == w)
         agent = self.agents[w]
         if self.record_events:
-            self._log(t, "award", w, award.order_id, (len(bids), round(winner.value, 12)))
+            n_bids = len(now) + len(later)
+            self._log(t, "award", w, award.order_id, (n_bids, round(winner.value, 12)))
         self._leave(w)
         if award.kind == _RESERVATION:
             agent.won(award, socs[w], t, wait_s=winner.value)
@@ -716,6 +786,16 @@ class Simulation:
         else:
             agent.won(award, socs[w], t)
             self._take_off(w, t)
+
+    def _score_terms(self, i: int) -> _ScoreTerms | None:
+        """What :meth:`_auction` needs to compute UAV ``i``'s bid itself: its learned
+        policy's scaler, weights, intercept and norm (``None``: another policy)."""
+        pol = self.agents[i].policy
+        if type(pol) is not LinearSvmPolicy:  # (a subclass may bid otherwise)
+            return None
+        (mu0, mu1, mu2), (sg0, sg1, sg2) = pol.scaler
+        w0, w1, w2 = pol.weights
+        return (mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, pol.intercept_, pol.weight_norm)
 
     def _schedule_reservation_check(self, i: int, t: float) -> None:
         period = self._period
@@ -767,7 +847,12 @@ class Simulation:
     def _leg_home(self, i: int, t: float, soc: float, dist_m: float, payload_kg: float) -> None:
         p = self.params
         back = max(dist_m - self.cfg.fc_radius_m, 0.0)
-        rate = float(energy.discharge_rate_pct_s(payload_kg, self._soh[i], p))
+        empty = payload_kg == 0.0
+        rate = self._rate_empty[i] if empty else None
+        if rate is None:
+            rate = float(energy.discharge_rate_pct_s(payload_kg, self._soh[i], p))
+            if empty:
+                self._rate_empty[i] = rate
         dt = back / p.speed_m_s
         soc_end = soc - rate * dt
         # With xi = 0.5 and no FC radius an abort return lands with exactly 0 %: the
