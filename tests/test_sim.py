@@ -1,9 +1,12 @@
 """The fast simulator: identical to the 2-s reference, deterministic, and the paper's results."""
 
+import json
+
 import numpy as np
 import pytest
 
 from fleet_controller.core.config import SimConfig
+from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.metrics import METRIC_KEYS
 from fleet_controller.sim import Simulation, run_trial
 
@@ -168,6 +171,16 @@ def test_export_policies_and_start_from_them(tmp_path) -> None:
         Simulation(SimConfig(weeks=DAY, policies=str(bad)))
     with pytest.raises(ValueError, match="has 25 UAVs, uavs=3"):
         Simulation(SimConfig(weeks=DAY, uavs=3, policies=str(path)))
+    data = json.loads(path.read_text())
+    for soh, why in ((1.7, "<= 1"), (float("nan"), "finite"), ("0.7", "number"), (0, "> 0")):
+        data["uavs"][3]["soh"] = soh
+        bad.write_text(json.dumps(data))  # NaN as JSON's NaN, which Python reads
+        with pytest.raises(ConfigError, match=rf"uavs\[3\]\.soh.*{why}"):
+            Simulation(SimConfig(weeks=DAY, policies=str(bad)))
+    data["uavs"][3] = 0.7
+    bad.write_text(json.dumps(data))
+    with pytest.raises(ConfigError, match=r"uavs\[3\] must be an object"):
+        Simulation(SimConfig(weeks=DAY, policies=str(bad)))
 
 
 @pytest.mark.parametrize(

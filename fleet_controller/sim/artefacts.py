@@ -21,6 +21,7 @@ from typing import Any
 
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.policy import LinearSvmPolicy
+from fleet_controller.core.validation import check_number, short_repr
 
 __all__ = ["FORMAT", "FleetPolicies"]
 
@@ -70,7 +71,7 @@ class FleetPolicies:
         if not isinstance(uavs, list) or not uavs:
             raise ConfigError("fleet-policy file has no 'uavs' list")
         return cls(
-            soh=tuple(float(u["soh"]) for u in uavs),
+            soh=tuple(_uav_soh(i, u) for i, u in enumerate(uavs)),
             policies=tuple(u.get("policy") for u in uavs),
             meta=dict(data.get("meta", {})),
         )
@@ -86,3 +87,17 @@ class FleetPolicies:
         except json.JSONDecodeError as exc:
             raise ConfigError(f"policy file {str(p)!r} is not valid JSON: {exc}") from exc
         return cls.from_dict(data)
+
+
+def _uav_soh(i: int, u: Any) -> float:
+    """``uavs[i]``'s SoH, in ``(0, 1]`` as :class:`SimConfig` takes it (errors name it)."""
+    if not isinstance(u, dict) or "soh" not in u:
+        raise ConfigError(
+            f"fleet-policy file: uavs[{i}] must be an object with a 'soh', got {short_repr(u)}"
+        )
+    try:
+        return check_number(
+            f"fleet-policy file: uavs[{i}].soh", u["soh"], lo=0.0, lo_open=True, hi=1.0
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
