@@ -804,7 +804,7 @@ def _start_run(
             f"agent{i}",
             ["agent", "--uav-id", str(i), "--mavlink", ep.pymavlink_url,
              "--mqtt", f"mqtts://{UAV[i]}@127.0.0.1:{port}/{P}", *_tls_args(broker, UAV[i]),
-             "--speedup", str(SPEEDUP), *EXPERIMENT],
+             "--speedup", str(SPEEDUP), "--hours", str(HOURS), *EXPERIMENT],
             env={PASSWORD_ENV: broker.password(UAV[i])},
         )  # fmt: skip
 

@@ -153,7 +153,10 @@ def start_agents(
     state: Path,
     speedup: float = SPEEDUP,
     tau_min: float = TAU_MIN,
+    hours: float = HOURS,
 ) -> None:
+    """One ``fleet agent`` per vehicle, with the FC's ``--hours`` (so that its counts, as
+    the FC's, leave out what comes after the horizon)."""
     for i, ep in enumerate(fleet.endpoints):
         procs.spawn(
             f"agent{i}",
@@ -168,6 +171,8 @@ def start_agents(
             str(speedup),
             "--state-dir",
             str(state),
+            "--hours",
+            str(hours),
             *_experiment(tau_min),
         )
 
@@ -420,7 +425,7 @@ async def test_an_agent_killed_for_good_loses_its_order_to_another_uav(
     hours, tau = 12.0, 30.0
     healthiest = int(np.argmax(fleet_soh(_sim())))
     async with emulated_fleet() as fleet, Observer(mqtt_broker.url) as obs:
-        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state", tau_min=tau)
+        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state", tau_min=tau, hours=hours)
         fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store, hours=hours, tau_min=tau))
 
         def in_flight() -> tuple[int, int] | None:
@@ -504,7 +509,7 @@ async def test_agents_killed_in_flight_and_restarted_lose_nothing(
     rng = random.Random(int(os.environ.get("FLEET_TEST_KILL_SEED", "13")))
     kills: list[tuple[int, str]] = []
     async with emulated_fleet(speedup=speedup) as fleet, Observer(mqtt_broker.url) as obs:
-        start_agents(procs, fleet, mqtt_broker.url, state, speedup)
+        start_agents(procs, fleet, mqtt_broker.url, state, speedup, hours=hours)
         agents = {i: procs.procs[i] for i in range(UAVS)}
         lives = dict.fromkeys(range(UAVS), 1)
         fc = procs.spawn("fc", *fc_argv(mqtt_broker.url, store, speedup=speedup, hours=hours))
@@ -699,6 +704,7 @@ async def test_two_fcs_each_with_its_fleet_on_its_own_prefix(
                         "agent",
                         *("--uav-id", str(i), "--mavlink", ep.pymavlink_url, "--mqtt", url),
                         *("--speedup", str(SPEEDUP), "--state-dir", str(tmp_path / f"s{j}")),
+                        *("--hours", str(HOURS)),
                         *_experiment(),
                         *region,
                         *("--fc-index", str(j)),

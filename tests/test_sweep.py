@@ -102,8 +102,10 @@ def test_killed_sweep_rerun_runs_only_the_missing_trials(tmp_path: Path) -> None
 
 
 def test_sigint_stops_cleanly_with_exit_130(tmp_path: Path) -> None:
+    # 200 trials: far more than can finish between the first record and the signal (the
+    # simulator got fast enough that 40 short ones sometimes all did)
     cmd = [sys.executable, "-m", "fleet_controller.cli", "sweep", "--out", str(tmp_path),
-           "--tau", "6,8", "--runs", "20", "--weeks", "0.25", "--uavs", "8",
+           "--tau", "6,8", "--runs", "100", "--weeks", "0.5", "--uavs", "8",
            "--workers", "2", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     while not record_files(tmp_path) and proc.poll() is None:
@@ -112,7 +114,7 @@ def test_sigint_stops_cleanly_with_exit_130(tmp_path: Path) -> None:
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err
-    assert 1 <= len(record_files(tmp_path)) < 40
+    assert 1 <= len(record_files(tmp_path)) < 200
     assert f"Resume with: fleet sweep --out {tmp_path} --tau 6,8" in err, err  # the same command
 
 
