@@ -84,6 +84,14 @@ class VehicleStatus:
     #: battery is reset); the vehicle still navigates
     failsafe: bool = False
 
+    @property
+    def off_the_ground(self) -> bool:
+        """Not on the ground, by the landed state; an unknown one (never reported, e.g. its
+        stream request lost) counts as off the ground only when armed."""
+        if self.landed is LandedState.UNKNOWN:
+            return self.armed
+        return self.landed is not LandedState.ON_GROUND
+
 
 @dataclass(frozen=True, slots=True)
 class Waypoint:

@@ -453,7 +453,7 @@ class AgentService:
         """After an unexpected error in the mission code: safe first, then the books."""
         agent, now = self.agent, self.clock.now()
         state = agent.state
-        if state in (UavState.DELIVER, UavState.PREPARE) and not self.airborne():
+        if state in (UavState.DELIVER, UavState.PREPARE) and not self._airborne():
             agent.scrub(now)  # never left the FC
             self.mission_failures["takeoff:error"] += 1
             self.current_order = None
@@ -474,15 +474,13 @@ class AgentService:
         self._changed()
         await self._landing(check_modes=False)
 
-    def airborne(self) -> bool:
-        """In the air, by the landed state or the altitude (an unknown landed state counts
+    def _airborne(self) -> bool:
+        """In the air, by the altitude or the landed state (an unknown landed state counts
         as in the air only when armed)."""
-        st, p = self.vehicle.status, self.vehicle.position
+        p = self.vehicle.position
         if p is not None and p.relative_alt_m > self.mission_limits.airborne_alt_m:
             return True
-        if st.landed is LandedState.UNKNOWN:
-            return st.armed
-        return st.landed is not LandedState.ON_GROUND
+        return self.vehicle.status.off_the_ground
 
     def _resume_clock(self, journal: dict[str, Any]) -> None:
         """Set our clock from a journal's ``(wall_s, sim_s)`` (a driver whose clock follows
@@ -495,7 +493,7 @@ class AgentService:
             journal = self.read_journal()
             if journal is not None:
                 self._resume_clock(journal)
-            if journal is not None or self.airborne() or self.vehicle.status.armed:
+            if journal is not None or self._airborne() or self.vehicle.status.armed:
                 self._mission = tg.create_task(
                     self._guarded_resume(journal), name=f"fleet[uav-{self.uav_id:02d}].resume"
                 )
@@ -687,7 +685,7 @@ class AgentService:
         down away from the FC.
         """
         agent, v = self.agent, self.vehicle
-        airborne = self.airborne()
+        airborne = self._airborne()
         if airborne:
             await self._flight_rates()
         log.warning(
@@ -1226,7 +1224,7 @@ class AgentService:
     async def _make_safe(self) -> None:
         """After a failed take-off at the FC: on the ground and disarmed."""
         v = self.vehicle
-        if self.airborne():
+        if self._airborne():
             try:
                 await v.land()
             except LinkError:

@@ -42,7 +42,7 @@ from fleet_controller.core.messages import UavState
 from fleet_controller.core.metrics import summarize
 from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule
 from fleet_controller.core.validation import check_number
-from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, LandedState, Vehicle
+from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, Vehicle
 from fleet_controller.runtime.agent_service import AgentService
 from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fc_service import FcService
@@ -700,30 +700,22 @@ async def check_vehicle_clocks(vehicles: list[Vehicle], speedup: float) -> list[
 _FLYING = (UavState.DELIVER, UavState.RETURN)
 
 
-def _up(vehicle: Vehicle) -> bool:
-    """Not on the ground, by the landed state. A disarmed vehicle whose landed state never
-    came (a stream request lost) is not up: sent RTL, it would switch mode on the ground
-    and be waited for in vain. As before, the landed state decides, not the altitude."""
-    st = vehicle.status
-    if st.landed is LandedState.UNKNOWN:
-        return st.armed
-    return st.landed is not LandedState.ON_GROUND
-
-
 async def bring_home(run: LiveRun) -> None:
     """Nothing is left mid-air silently: RTL every airborne vehicle and wait for it.
 
     Waits at most ``config.land_timeout_s`` wall seconds (on the run's clock); what is
     still in the air then is named in ``run.airborne_at_end``.
     """
-    flying = [s for s in run.agents if s.agent.state in _FLYING or _up(s.vehicle)]
+    flying = [s for s in run.agents if s.agent.state in _FLYING or s.vehicle.status.off_the_ground]
     for s in flying:
         with contextlib.suppress(LinkError):
             await s.vehicle.return_to_launch()
     clock = run.clock or ScaledClock(1.0)
     deadline = clock.now() + run.config.land_timeout_s * clock.speedup
     while flying and clock.now() < deadline:
-        flying = [s for s in flying if _up(s.vehicle) and not s.vehicle.status.emergency]
+        flying = [
+            s for s in flying if s.vehicle.status.off_the_ground and not s.vehicle.status.emergency
+        ]
         if flying:
             await clock.sleep_until(clock.now() + 0.1 * clock.speedup)
     run.airborne_at_end = [s.uav_id for s in flying]
