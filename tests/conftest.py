@@ -13,12 +13,14 @@ without mosquitto, as amqtt has no ACLs.
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from collections.abc import Callable, Iterator
@@ -243,7 +245,9 @@ def _install_chromium() -> str | None:
     if apt is None or os.geteuid() != 0:
         return None
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    cmd = [apt, "install", "-y", "--no-install-recommends", "chromium"]
+    # (and wait for dpkg's lock if something else installs meanwhile)
+    cmd = [apt, "-o", "DPkg::Lock::Timeout=600", "install", "-y", "--no-install-recommends"]
+    cmd.append("chromium")
     _say(f"chromium not found; installing it: {' '.join(cmd)}")
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     if done.returncode != 0:  # a fresh machine may have no package lists yet
@@ -262,7 +266,13 @@ def _install_chromium() -> str | None:
 def chromium_path() -> str:
     """Path of a Chromium binary (Debian's), installed once with apt-get if missing and
     we are root; the test is skipped with the reason otherwise."""
-    found = _find_chromium() or _install_chromium()
+    found = _find_chromium()
+    if found is None:
+        # One install for every xdist worker: the others wait for it (two apt-gets at once
+        # fail on dpkg's lock, and the loser's browser tests were skipped).
+        with open(Path(tempfile.gettempdir()) / "fleet-tests-chromium.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            found = _find_chromium() or _install_chromium()
     if found is None:
         pytest.skip(
             "no chromium: install Debian's package (apt-get install chromium) "
