@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import logging
 import math
 import random
 from collections.abc import Callable
@@ -26,7 +27,13 @@ from fleet_controller.core.messages import (
 )
 from fleet_controller.testing import check_bus
 from fleet_controller.transports.bus import InProcessBus
-from fleet_controller.transports.mqtt import Backoff, MqttBus, MqttUrl, parse_mqtt_url
+from fleet_controller.transports.mqtt import (
+    TAKEOVER_STREAK,
+    Backoff,
+    MqttBus,
+    MqttUrl,
+    parse_mqtt_url,
+)
 
 if TYPE_CHECKING:
     from conftest import Broker
@@ -348,6 +355,34 @@ async def test_reconnects_with_backoff_resubscribes_and_sends_its_queue(
         assert await _take(sub, 5) == queued
     assert bus.stats.connects == 2
     assert bus.stats.disconnects == 1
+    assert bus.stats.suspected_takeovers == 0  # the broker was away: not another client
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
+async def test_two_clients_with_one_client_id_are_told_another_has_it(
+    mqtt_broker: Broker, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The broker closes the older of two connections with one client id (in MQTT 3.1.1
+    without a reason); each bus reconnects at once, closing the other's: connections lost
+    again and again right after they were made. Both say so, and both keep working."""
+    if mqtt_broker.kind != "mosquitto":  # amqtt closes the older once, then keeps both
+        pytest.skip(f"{mqtt_broker.kind} does not close the older of two connections")
+    backoff = Backoff(initial_s=0.05, max_s=0.2)
+
+    def twin() -> MqttBus:
+        return MqttBus(
+            mqtt_broker.url, client_id="fleet-twin", persistent_session=True, backoff=backoff
+        )
+
+    with caplog.at_level(logging.ERROR, logger="fleet_controller.transports.mqtt"):
+        async with twin() as a, twin() as b:
+            await _until(lambda: min(a.stats.suspected_takeovers, b.stats.suspected_takeovers) > 0)
+    for bus in (a, b):
+        assert bus.stats.disconnects >= TAKEOVER_STREAK
+    errors = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    said = "another client is probably connected with client id 'fleet-twin'"
+    assert any(said in e for e in errors), errors
 
 
 @pytest.mark.asyncio
@@ -416,3 +451,4 @@ async def test_broker_restart_mid_stream_loses_nothing(mqtt_broker: Broker) -> N
     assert firsts == sorted(firsts, key=lambda r: int(r[1:])), "per-publisher order"
     assert submitter.stats.connects == 2
     assert fc_backoff_check.connects == 2
+    assert fc.stats.suspected_takeovers == submitter.stats.suspected_takeovers == 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 from collections.abc import AsyncIterator
 from contextlib import AsyncExitStack
 from pathlib import Path
@@ -20,8 +21,10 @@ import pytest_asyncio
 
 from fleet_controller.core.auction import WinnerRule
 from fleet_controller.core.config import SimConfig
+from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.fc import FulfilmentCentre, OrderStatus, mission_bound_s
 from fleet_controller.core.messages import (
+    MAX_ID,
     Award,
     Bid,
     BidKind,
@@ -30,6 +33,7 @@ from fleet_controller.core.messages import (
     Message,
     OrderRejected,
     OrderRequest,
+    TaskAnnouncement,
     UavState,
     UavStatus,
 )
@@ -387,6 +391,61 @@ async def test_counters_task_ids_and_request_ids_survive_a_restart(tmp_path: Pat
         await again.submit({"distance_m": 2000, "mass_kg": 1, "request_id": "keep"})
         == (again.request_ids["keep"])
     )
+
+
+@pytest.mark.asyncio
+async def test_another_fc_announcing_on_the_same_bus_is_noticed_and_the_fc_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Two FCs on one prefix: each starts its task ids at a random block and hears its own
+    announcements; one with an id it never issued is another FC's, counted and logged as
+    an error. What the broker hands the session before the FC announced anything (a
+    predecessor's, restarted without a store) is not taken for another FC's."""
+    from fleet_controller.runtime.fc_service import TASK_ID_BLOCK, random_first_task_id
+
+    first = random_first_task_id()
+    assert first % TASK_ID_BLOCK == 0 and 1 <= first <= MAX_ID // 2
+    bus, clock = InProcessBus(), StepClock()
+    with OrderStore(tmp_path / "fc.sqlite") as store:
+        fc = make_fc(bus, clock, store, first_task_id=first)
+        h = Harness(bus, clock, fc)
+        assert fc.fc.next_task_id == first
+        other = first + 7 * TASK_ID_BLOCK if first < MAX_ID // 4 else first - 7 * TASK_ID_BLOCK
+
+        def task(tid: int) -> TaskAnnouncement:
+            return TaskAnnouncement(task_id=tid, order_id=0, distance_m=2000.0, mass_kg=1.0)
+
+        await fc.handle(task(first - 3))  # left for the session before we announced
+        assert fc.stats.dropped["other_fc"] == 0
+        oid = await _won_by(h, 0)
+        await fc.handle(task(first))  # our own, back from the bus
+        assert fc.stats.dropped["other_fc"] == 0
+        with caplog.at_level(logging.ERROR, logger="fleet_controller.runtime"):
+            await fc.handle(task(other))
+            await fc.handle(task(other + 1))
+        assert fc.stats.dropped["other_fc"] == 2
+        errors = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+        assert len(errors) == 1 and f"task {other} " in errors[0], errors
+        assert "another FC" in errors[0] and "own prefix" in errors[0]
+        # it goes on: its order is delivered and counted
+        await h.report(oid, 0, "delivered")
+        assert h.rec(oid).status is OrderStatus.DELIVERED
+        await fc.handle(task(first + 1_000))  # not issued yet, but in our block: foreign too
+        assert fc.stats.dropped["other_fc"] == 3
+        next_task = fc.fc.next_task_id
+        fc.save_counters()
+    with OrderStore(tmp_path / "fc.sqlite") as store:
+        again = make_fc(InProcessBus(), StepClock(), store, first_task_id=random_first_task_id())
+        # a restart goes on from its store, and its predecessor's ids are its own
+        assert again.fc.next_task_id > next_task and again.task_id_origin == first
+        await again.handle(task(first))
+        assert again.stats.dropped["other_fc"] == 3
+
+
+def test_first_task_id_is_checked() -> None:
+    for bad in (0, -5, MAX_ID, 1.5, True, "7"):
+        with pytest.raises(ConfigError, match="first_task_id"):
+            make_fc(InProcessBus(), StepClock(), first_task_id=bad)
 
 
 @pytest.mark.asyncio

@@ -159,7 +159,11 @@ def test_acl_grants_each_topic_to_its_one_speaker(prefix: str) -> None:
             if isinstance(msg, Bid | DeliveryReport | UavStatus):
                 assert writers == {agent}, msg
                 assert readers == {fc, monitor}, msg
-            elif isinstance(msg, TaskAnnouncement | Award):
+            elif isinstance(msg, TaskAnnouncement):
+                assert writers == {fc}, msg
+                # the FC hears its own: another FC's announcements on the prefix are noticed
+                assert readers == others | {monitor, fc}, msg
+            elif isinstance(msg, Award):
                 assert writers == {fc}, msg
                 assert readers == others | {monitor}, msg
             elif isinstance(msg, OrderRequest):

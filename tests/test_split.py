@@ -662,6 +662,41 @@ def test_bad_flags_exit_2(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.asyncio
+@pytest.mark.parametrize("client_ids", ["default", "own"])
+async def test_a_second_fc_on_the_same_prefix_is_noticed_by_both(
+    mqtt_broker: Any, procs: Procs, tmp_path: Path, client_ids: str
+) -> None:
+    """The operator's mistake: a second ``fleet fc`` on a prefix that already has one. With
+    its own client id, each FC hears the other's task announcements (ids it never issued)
+    and counts them (``dropped.other_fc``). With the same default client id the two take
+    the broker session from each other (each then hears only its own announcements): each
+    sees its connection lost again and again right after it was made
+    (``mqtt.suspected_takeovers``). Either way both say so in their logs and their counts,
+    and both run to their horizon."""
+    hours = 1.0
+    async with emulated_fleet() as fleet:
+        start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state", hours=hours)
+        fcs = []
+        for j in range(2):
+            extra = ("--client-id", f"fc-test-{j}") if client_ids == "own" else ()
+            argv = fc_argv(mqtt_broker.url, tmp_path / f"fc{j}.sqlite", *extra, hours=hours)
+            fcs.append(procs.spawn(f"fc{j}", *argv))
+        for j, fc in enumerate(fcs):
+            assert await procs.wait(fc) == 0, procs.log(f"fc{j}")
+    for j in range(2):
+        m = fc_result(procs, f"fc{j}")
+        err = (tmp_path / f"fc{j}.err").read_text(errors="replace")
+        if client_ids == "own":
+            assert m["dropped"].get("other_fc", 0) > 0, (m["dropped"], procs.log(f"fc{j}"))
+            assert "announced by another FC on this bus" in err and "own prefix" in err
+            assert m["mqtt"]["suspected_takeovers"] == 0, m["mqtt"]
+        else:
+            assert m["mqtt"]["suspected_takeovers"] > 0, (m["mqtt"], procs.log(f"fc{j}"))
+            assert "another client is probably connected with client id 'fleet-fc'" in err
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
 async def test_two_fcs_each_with_its_fleet_on_its_own_prefix(
     mqtt_broker: Any, procs: Procs, tmp_path: Path
 ) -> None:

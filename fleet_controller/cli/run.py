@@ -316,6 +316,18 @@ def print_result(metrics: dict[str, Any], *, as_json: bool, airborne_exit: bool 
             print(f"  STILL IN THE AIR: UAVs {metrics['airborne_at_end']}")
         if metrics.get("missing"):
             print(f"  MISSING (silent past their mission's deadline): UAVs {metrics['missing']}")
+        takeovers = (metrics.get("mqtt") or {}).get("suspected_takeovers", 0)
+        if takeovers:
+            print(
+                "  ANOTHER CLIENT with this MQTT client id took the session over and over "
+                f"({takeovers}x): is a second FC running on this prefix?"
+            )
+        other = (metrics.get("dropped") or {}).get("other_fc", 0)
+        if other:
+            print(
+                f"  ANOTHER FC on this MQTT prefix announced {other} tasks: the bids and counts "
+                "were split between the two (give each FC its own prefix)"
+            )
     sys.stdout.flush()
     if airborne_exit and metrics.get("airborne_at_end"):
         return EXIT_AIRBORNE

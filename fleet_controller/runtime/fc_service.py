@@ -20,6 +20,11 @@ come twice, late or out of order, and any client with a broker account may send 
 - A submitted order with a ``request_id`` is taken once, however often it arrives.
 - Task ids keep growing across restarts: blocks of :data:`TASK_ID_BLOCK` ids are reserved in
   the store, and a new incarnation starts above the last block.
+- Another FC on the same bus (two ``fleet fc`` on one MQTT prefix, which would split the
+  fleet's bids and counts) is noticed: over MQTT an FC starts its task ids at a random
+  block (``first_task_id``), hears its own announcements, and one with an id it never
+  issued is counted (``dropped["other_fc"]`` in the metrics) and logged as an error. It
+  is not a reason to stop: the FC goes on as before.
 - An award that was never taken is reclaimed: the UAV it went to answers a *later* task
   (it never took the award: lost while the FC or the broker restarted, or refused).
 - A UAV that holds an order and has been silent past the mission's deadline
@@ -42,6 +47,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import secrets
 from collections import Counter
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
@@ -51,9 +57,10 @@ from typing import Any, Final
 import numpy as np
 
 import energy
-from fleet_controller.core.errors import BusError
+from fleet_controller.core.errors import BusError, ConfigError
 from fleet_controller.core.fc import FulfilmentCentre, OrderRecord, OrderStatus, mission_bound_s
 from fleet_controller.core.messages import (
+    MAX_ID,
     Award,
     Bid,
     BidKind,
@@ -72,13 +79,14 @@ from fleet_controller.core.orders import Order
 from fleet_controller.core.validation import (
     MAX_PAYLOAD_BYTES,
     BadInput,
+    check_int,
     loads_json,
     log_worthy,
 )
 from fleet_controller.runtime.clock import Clock
 from fleet_controller.transports.bus import Bus
 
-__all__ = ["FC_INPUTS", "TASK_ID_BLOCK", "FcService", "FcStats", "Holding"]
+__all__ = ["FC_INPUTS", "TASK_ID_BLOCK", "FcService", "FcStats", "Holding", "random_first_task_id"]
 
 log = logging.getLogger("fleet_controller.runtime")
 
@@ -87,10 +95,25 @@ log = logging.getLogger("fleet_controller.runtime")
 TASK_ID_BLOCK: Final = 100_000
 #: Id of the first order submitted while running (seeded orders count from 0).
 FIRST_SUBMITTED_ID: Final = 10_000_000
-#: What the FC subscribes to.
-FC_INPUTS: Final = (Bid, DeliveryReport, UavStatus, OrderRequest, InvalidMessage)
+#: What the FC subscribes to (its own announcements too: to notice another FC on the bus).
+FC_INPUTS: Final = (
+    Bid,
+    DeliveryReport,
+    UavStatus,
+    OrderRequest,
+    TaskAnnouncement,
+    InvalidMessage,
+)
 #: How long (sim s) a reservation may be held past its forecast before the UAV gives it back.
 RESERVATION_GRACE_S: Final = 60.0
+
+
+def random_first_task_id() -> int:
+    """A random multiple of :data:`TASK_ID_BLOCK` in ``[1, MAX_ID // 2]``: where the task ids
+    of an FC on a shared bus start, so that two FCs on one prefix announce different ids
+    (the upper half of the id range is left for growth: 10^9 tasks)."""
+    return (1 + secrets.randbelow(MAX_ID // 2 // TASK_ID_BLOCK)) * TASK_ID_BLOCK
+
 
 _HELD = (OrderStatus.ALLOCATED, OrderStatus.RESERVED)
 _TAKEN_BACK = frozenset({"reclaimed", "missing"})  # the FC's own requeue events
@@ -162,6 +185,9 @@ class FcService:
     drain_s : float, default 0.5
         Wall seconds the FC still takes input after the horizon: the reports of what
         happened before it that were on their way (no new task is announced).
+    first_task_id : int, optional
+        Where a new FC's task ids start (:func:`random_first_task_id` over a shared bus);
+        a restarted one goes on from its store. Default: 1.
     """
 
     def __init__(
@@ -183,6 +209,7 @@ class FcService:
         mission_factor: float = 1.5,
         mission_extra_s: float = 300.0,
         drain_s: float = 0.5,
+        first_task_id: int | None = None,
     ) -> None:
         self.fc = fc
         self.bus = bus
@@ -227,17 +254,32 @@ class FcService:
         self._idle_missing_s = mission_bound_s(
             math.inf, params=energy_params, factor=mission_factor, extra_s=mission_extra_s
         )
+        #: where this FC's task ids started (its first incarnation's first id)
+        self.task_id_origin = self.fc.next_task_id
         self._restore()
+        if first_task_id is not None and "task_id_origin" not in self._meta:
+            try:
+                check_int("first_task_id", first_task_id, lo=1, hi=MAX_ID // 2)
+            except ValueError as exc:
+                raise ConfigError(f"FcService: {exc}") from None
+            if first_task_id > self.fc.next_task_id:
+                self.fc.next_task_id = first_task_id
+            self.task_id_origin = first_task_id
+            if self.store is not None:
+                self.store.write_meta({"task_id_origin": first_task_id})
         self._first_task_id = self.fc.next_task_id
         self._task_ids_reserved = self._first_task_id
+        self._announced = False  # this incarnation has announced a task
 
     # -- restart ----------------------------------------------------------------------
 
     def _restore(self) -> None:
         store = self.store
+        self._meta: dict[str, Any] = {}
         if store is not None:
             store.restore_into(self.fc)
-            meta = store.meta()
+            self._meta = meta = store.meta()
+            self.task_id_origin = int(meta.get("task_id_origin", self.task_id_origin))
             self.next_generated = int(meta.get("next_generated", 0))
             self.next_submitted_id = int(meta.get("next_submitted_id", FIRST_SUBMITTED_ID))
             floor = int(meta.get("task_id_floor", 1))
@@ -298,11 +340,11 @@ class FcService:
 
     # -- input that is refused ----------------------------------------------------------
 
-    def _drop(self, code: str, detail: str) -> None:
+    def _drop(self, code: str, detail: str, *, level: int = logging.WARNING) -> None:
         self.stats.dropped[code] += 1
         n = self.stats.dropped[code]
         if log_worthy(n):
-            log.warning("FC dropped input (%s, %d so far): %s", code, n, detail)
+            log.log(level, "FC dropped input (%s, %d so far): %s", code, n, detail)
 
     def _known(self, uav_id: int, what: object) -> bool:
         if self.roster is not None and uav_id not in self.roster:
@@ -680,6 +722,24 @@ class FcService:
 
     # -- bids ------------------------------------------------------------------------
 
+    def _on_task(self, task: TaskAnnouncement) -> None:
+        """One of our own announcements back from the bus, or another FC's."""
+        if self.task_id_origin <= task.task_id < self.fc.next_task_id:
+            return  # ours (or a predecessor's, from the same store)
+        if not self._announced:
+            # What the broker kept for our session and hands us as we connect may be a
+            # predecessor's (restarted without a store: its ids are not ours to know).
+            return
+        self._drop(
+            "other_fc",
+            f"task {task.task_id} (order {task.order_id}, sim {task.time_s:.0f} s) was "
+            f"announced by another FC on this bus: ours are {self.task_id_origin}.."
+            f"{self.fc.next_task_id - 1}. Two FCs on one MQTT prefix split the fleet's bids "
+            "and counts: give each its own prefix (mqtt://HOST/PREFIX, or --fcs N --fc-index "
+            "J) and stop the other",
+            level=logging.ERROR,
+        )
+
     def _on_bid(self, bid: Bid) -> None:
         uid = bid.uav_id
         if not self._known(uid, bid):
@@ -714,6 +774,8 @@ class FcService:
             self._on_status(item)
         elif isinstance(item, OrderRequest):
             await self.submit(item)
+        elif isinstance(item, TaskAnnouncement):
+            self._on_task(item)
         elif isinstance(item, InvalidMessage):
             if item.type == OrderRequest.TYPE:
                 await self.submit(item)  # answered with an OrderRejected
@@ -789,6 +851,7 @@ class FcService:
         bids: list[Bid] = []
         self._auction = (task, set(avail), bids, event)
         self.stats.announced += 1
+        self._announced = True
         try:
             await self.bus.publish(task)
             await self._wait_bids(event)

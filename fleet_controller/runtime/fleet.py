@@ -45,7 +45,7 @@ from fleet_controller.core.validation import check_number
 from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, Vehicle
 from fleet_controller.runtime.agent_service import AgentService
 from fleet_controller.runtime.clock import ClockView, ScaledClock
-from fleet_controller.runtime.fc_service import FcService
+from fleet_controller.runtime.fc_service import FcService, random_first_task_id
 from fleet_controller.transports.broker import agent_username, fc_username
 from fleet_controller.transports.bus import Bus, InProcessBus
 
@@ -458,6 +458,8 @@ async def _open_fleet(
                 # be on their way; with them here they are queued (and the agents, which
                 # stop after the FC, would fly on meanwhile)
                 drain_s=0.0 if ids else 0.5,
+                # on a shared bus: ids of its own, so that another FC there is noticed
+                first_task_id=random_first_task_id() if mqtt_url is not None else None,
             )
             if resumed:
                 log.warning("resumed %d orders at sim %.0f s", len(fc_core.records), clock.now())
@@ -791,4 +793,11 @@ def fleet_metrics(run: LiveRun) -> dict[str, Any]:
     m["dropped"] = dict(sorted(fc.stats.dropped.items()))
     m["mission_failures"] = dict(sorted(fc.stats.mission_failures.items()))
     m["stopped_early"] = run.stopped_early
+    bus_stats = getattr(run.bus, "stats", None)
+    if hasattr(bus_stats, "suspected_takeovers"):  # over MQTT (MqttStats)
+        m["mqtt"] = {
+            "connects": bus_stats.connects,
+            "disconnects": bus_stats.disconnects,
+            "suspected_takeovers": bus_stats.suspected_takeovers,
+        }
     return m

@@ -23,7 +23,7 @@ account's (persistent) session, the FC's included:
 user                   publishes                              reads
 =====================  =====================================  ==========================
 ``P-fc``               ``P/fc/task``, ``P/fc/award``,         ``P/uav/+/bid|report|status``,
-                       ``P/orders/rejected``                  ``P/orders/submit``
+                       ``P/orders/rejected``                  ``P/orders/submit``, ``P/fc/task``
 ``P-agent-I``          ``P/uav/I/bid|report|status``          ``P/fc/task``, ``P/fc/award``
 ``P-orders[-NAME]``    ``P/orders/submit``                    ``P/orders/rejected``
 ``P-monitor``          nothing                                ``P/#``
@@ -189,6 +189,11 @@ def acl_rules(prefix: str, uavs: int, submitters: Sequence[str] = ()) -> dict[st
             *(AclRule("read", topic_filter(k, prefix), f"every UAV's {w}") for k, w in per_uav),
             AclRule("read", topic_filter(OrderRequest, prefix), "submitted orders"),
             AclRule("write", topic_filter(TaskAnnouncement, prefix), "task announcements"),
+            AclRule(
+                "read",
+                topic_filter(TaskAnnouncement, prefix),
+                "task announcements: its own, and another FC's on this prefix (noticed)",
+            ),
             AclRule("write", topic_filter(Award, prefix), "awards"),
             AclRule("write", topic_filter(OrderRejected, prefix), "answers to invalid orders"),
         ],

@@ -71,10 +71,13 @@ import aiomqtt
 
 from fleet_controller.core.errors import BusError, ConfigError
 from fleet_controller.core.messages import MESSAGE_TYPES, InvalidMessage, Message
+from fleet_controller.core.validation import log_worthy
 from fleet_controller.transports.bus import decode, note_invalid, topic_filter, topic_for
 
 __all__ = [
     "PASSWORD_ENV",
+    "SHORT_CONNECTION_S",
+    "TAKEOVER_STREAK",
     "Backoff",
     "MqttBus",
     "MqttStats",
@@ -91,6 +94,13 @@ _log = logging.getLogger(__name__)
 ALL_KINDS: tuple[type[Message], ...] = MESSAGE_TYPES
 _SUBSCRIBABLE: tuple[type[Message] | type[InvalidMessage], ...] = (*MESSAGE_TYPES, InvalidMessage)
 _AUTH_REFUSALS = frozenset({4, 5, 134, 135})  # MQTT 3.1.1 and 5 CONNACK codes
+
+#: A connection lost within this many wall seconds of being made is short-lived; this many
+#: in a row, each made at once, is the signature of another client with our client id
+#: (the broker closes the older of two connections with one id, and in MQTT 3.1.1 says
+#: nothing about why). A broker that restarts refuses connections for a while instead.
+SHORT_CONNECTION_S = 5.0
+TAKEOVER_STREAK = 3
 
 
 # -- URLs, credentials, TLS --------------------------------------------------------------
@@ -350,6 +360,9 @@ class MqttStats:
     connects: int = 0  #: successful connections (the first one included)
     connect_failures: int = 0  #: failed connection attempts
     disconnects: int = 0  #: connections that were lost
+    #: times :data:`TAKEOVER_STREAK` connections in a row were lost within
+    #: :data:`SHORT_CONNECTION_S` of being made: another client with this client id
+    suspected_takeovers: int = 0
     sent: int = 0  #: messages acknowledged by the broker
     received: int = 0  #: messages decoded and dispatched
     decode_errors: int = 0  #: messages that did not decode (all reasons)
@@ -751,6 +764,9 @@ class MqttBus:
     async def _connection_loop(self) -> None:
         attempt = 0
         serial = 0
+        short = 0  # connections in a row lost soon after they were made, each at once
+        clock = asyncio.get_running_loop().time
+        connected_at = 0.0
         while True:
             client = self._new_client()
             try:
@@ -758,9 +774,12 @@ class MqttBus:
                     if self._filter_refs:
                         await client.subscribe([(f, self.qos) for f in self._filter_refs])
                     serial += 1
+                    if attempt > 1:  # not at the first try after a loss: the broker was away
+                        short = 0
                     attempt = 0
                     self.stats.connects += 1
                     _log.info("%r: connected (connection %d)", self, serial)
+                    connected_at = clock()
                     self._client = client
                     self._notify()
                     await self._serve(client, serial)
@@ -769,6 +788,9 @@ class MqttBus:
                 self._last_error = exc
                 if self._client is client:
                     self.stats.disconnects += 1
+                    short = short + 1 if clock() - connected_at < SHORT_CONNECTION_S else 0
+                    if short >= TAKEOVER_STREAK and short % TAKEOVER_STREAK == 0:
+                        self._suspect_takeover(short)
                     _log.warning("%r: connection lost: %s (%s)", self, exc, exc.__cause__)
                 else:
                     self.stats.connect_failures += 1
@@ -804,6 +826,21 @@ class MqttBus:
             attempt += 1
             self.stats.backoff_s.append(delay)
             await asyncio.sleep(delay)
+
+    def _suspect_takeover(self, short: int) -> None:
+        self.stats.suspected_takeovers += 1
+        if log_worthy(self.stats.suspected_takeovers):
+            _log.error(
+                "%r: %d connections in a row were lost within %.0f s of being made: another "
+                "client is probably connected with client id %r, and the broker closes the "
+                "older of the two each time (two `fleet fc` on one prefix, or two `fleet "
+                "agent` for one UAV, share one session and split its messages). Stop the "
+                "other, or give each its own prefix (mqtt://HOST/PREFIX) or --client-id",
+                self,
+                short,
+                SHORT_CONNECTION_S,
+                self.client_id,
+            )
 
     def _fail(self, err: BusError, cause: BaseException) -> None:
         err.__cause__ = cause
