@@ -272,6 +272,39 @@ def test_an_auction_routes_every_order_within_reach() -> None:
     assert [r.metrics["orders"] for r in results] == np.bincount(routed.fc, minlength=4).tolist()
 
 
+@pytest.mark.parametrize("strategy", ["least-confident", "reservation"])
+def test_an_auction_that_skips_fcs_that_cannot_win_routes_as_one_that_asks_all(
+    strategy: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The FCs are asked in the order of a lower bound of their offers, and no more once
+    none can win: every order goes where asking every FC within reach sends it."""
+    from fleet_controller.core.region import cell_configs
+    from fleet_controller.sim.engine import Simulation
+    from fleet_controller.sim.region import _auction
+
+    cfg = SimConfig.from_mapping(
+        {"fcs": 9, "fc_spacing_m": 3000.0, "uavs": 6, "tau_min": 8.0, "weeks": 0.4,
+         "seed": 2, "routing": "auction", "strategy": strategy}
+    )  # fmt: skip
+    asked = []
+    offer = Simulation.offer
+
+    def counted(self: Simulation, *a: object) -> object:
+        asked.append(1)
+        return offer(self, *a)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Simulation, "offer", counted)
+    routed, results = _auction(cfg, region_orders(cfg), cell_configs(cfg), {})
+    pruned = len(asked)
+    monkeypatch.setattr(Simulation, "offer_bound", lambda self, t, d: -math.inf)
+    asked.clear()
+    every, results_every = _auction(cfg, region_orders(cfg), cell_configs(cfg), {})
+    assert pruned < len(asked)  # some FCs were not asked
+    np.testing.assert_array_equal(routed.fc, every.fc)
+    for r, e in zip(results, results_every, strict=True):
+        assert _without_wall(r.metrics) == _without_wall(e.metrics)
+
+
 def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
     paper = SimConfig(tau_min=20.0, weeks=0.5, seed=3)
     one = paper.replace(fcs=((0.0, 0.0),), routing="auction")

@@ -1140,8 +1140,18 @@ class Simulation:
         if not ok.any():
             return math.inf, windows
         begin = max(float(start[ok].min()), t + len(self.fc.queue) * self._period)
-        out = max(float(distance_m) - self.cfg.delivery_radius_m, 0.0) / self.params.speed_m_s
-        return begin + out, windows
+        return begin + self._out_s(distance_m), windows
+
+    def offer_bound(self, t: float, distance_m: float) -> float:
+        """A lower bound of :meth:`offer`'s value at ``t`` for an order ``distance_m`` away
+        (its queue advertised once, then the flight out), without the bid windows: an FC
+        whose bound is later than another's offer cannot win the order."""
+        self._check_arrival(t)
+        self.advance(t)
+        return t + len(self.fc.queue) * self._period + self._out_s(distance_m)
+
+    def _out_s(self, distance_m: float) -> float:
+        return max(float(distance_m) - self.cfg.delivery_radius_m, 0.0) / self.params.speed_m_s
 
     def feed(
         self,

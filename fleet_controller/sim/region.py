@@ -62,13 +62,20 @@ def _auction(
         t = float(orders.arrival_s[k])
         mass = float(orders.mass_kg[k])
         row = orders.distances_from_fcs(k)
+        # The earliest offer wins, then the shorter flight, then the lower FC index. An
+        # FC whose bound (its queue and its flight out) is later than the best offer so
+        # far cannot win: the FCs are asked in the order of their bounds until then.
+        bounds = sorted(
+            (sims[j].offer_bound(t, float(row[j])), float(row[j]), j)
+            for j in np.flatnonzero(row <= reach).tolist()
+        )
         best = (math.inf, math.inf, int(nearest[k]), None)
-        for j in np.flatnonzero(row <= reach):
-            j = int(j)
-            value, windows = sims[j].offer(t, float(row[j]), mass)
-            cand = (value, float(row[j]), j, windows)
-            if cand[:2] < best[:2]:
-                best = cand
+        for bound, d, j in bounds:
+            if (bound, d, j) > best[:3]:
+                break
+            value, windows = sims[j].offer(t, d, mass)
+            if (value, d, j) < best[:3]:
+                best = (value, d, j, windows)
         j = best[2]
         fc[k] = j
         windows = best[3] if math.isfinite(best[0]) else None
