@@ -163,7 +163,14 @@ async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path)
 
     sim = SimConfig.from_mapping({"fcs": [[-2000, 0], [2000, 500]], "uavs": 2, "tau_min": 8.0})
     home = (47.397742, 8.545594, 488.0)
-    cfg = LiveConfig(sim=sim, hours=0.3, speedup=100.0, home=home, tlog=str(tmp_path / "d.tlog"))
+    cfg = LiveConfig(
+        sim=sim,
+        hours=0.3,
+        speedup=100.0,
+        home=home,
+        tlog=str(tmp_path / "d.tlog"),
+        store_path=str(tmp_path / "orders.sqlite"),
+    )
     async with open_region(cfg) as region:
         assert len(region.runs) == 2
         for run, (east, north) in zip(region.runs, sim.fcs, strict=True):
@@ -183,6 +190,17 @@ async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path)
     assert record["lost"] == 0 and record["airborne_at_end"] == []
     assert (tmp_path / "d-fc0.tlog").stat().st_size > 0
     assert (tmp_path / "d-fc1.tlog").stat().st_size > 0
+    from fleet_controller.transports.store import OrderStore
+
+    for j, f in enumerate(record["fcs"]):  # one store per FC, with that FC's orders only
+        with OrderStore(tmp_path / f"orders-fc{j}.sqlite") as store:
+            stored = store.load()
+        arrivals = region.orders.schedule(j)[0]
+        assert len(stored) == f["orders"]
+        assert sorted(s.order.arrival_s for s in stored) == pytest.approx(
+            sorted(arrivals[arrivals < region.runs[j].end_sim_s])
+        )
+        assert sum(s.status == "delivered" for s in stored) == f["delivered"]
 
 
 @pytest.mark.parametrize("strategy", ["least-confident", "reservation", "oracle"])

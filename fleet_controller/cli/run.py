@@ -395,7 +395,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     add_flight_rates_argument(r)
     r.add_argument("--state-dir", metavar="DIR", help="save/resume each agent's policy here")
     r.add_argument("--orders-file", metavar="FILE", help="JSON lines of extra orders (tailed)")
-    r.add_argument("--store", metavar="FILE.sqlite", help="keep the FC's orders in SQLite")
+    r.add_argument(
+        "--store",
+        metavar="FILE.sqlite",
+        help="keep the FC's orders in SQLite (with --fcs: FILE-fcJ.sqlite for FC J)",
+    )
     add_signing_arguments(r)
     r.add_argument(
         "--vehicle-backend",

@@ -91,14 +91,14 @@ def cell_live_config(config: LiveConfig, j: int, *, default_home: bool = True) -
 
 def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
     """One :class:`LiveConfig` per FC in one process: :func:`cell_live_config`, each with
-    its own tlog (``NAME-fcJ.tlog``) and state directory (``DIR/fcJ``)."""
+    its own tlog (``NAME-fcJ.tlog``), order store (``NAME-fcJ.sqlite``) and state
+    directory (``DIR/fcJ``)."""
     sim = config.sim
     if sim.fcs is None:
         return [config]
     for flag, name in (
         ("--connect", "connect"),
         ("--orders-file", "orders_file"),
-        ("--store", "store_path"),
     ):
         if getattr(config, name):
             raise ConfigError(f"{flag} ({name}) takes one FC; not supported with --fcs yet")
@@ -108,6 +108,7 @@ def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
         dataclasses.replace(
             cell_live_config(config, j),
             tlog=_suffixed(config.tlog, j),
+            store_path=_suffixed(config.store_path, j),
             state_dir=None if config.state_dir is None else f"{config.state_dir}/fc{j}",
         )
         for j in range(sim.n_fcs)
