@@ -470,6 +470,9 @@ async def test_an_agent_killed_for_good_loses_its_order_to_another_uav(
             fc.send_signal(signal.SIGTERM)
         rc = await procs.wait(fc)
         assert rc == (130 if stopped else 0), procs.log("fc")  # 130: stopped early
+        # the agents too, while their vehicles are there to land (else each waits for its
+        # vanished vehicle until it is killed)
+        await procs.stop_all()
     m = fc_result(procs, "fc")
     assert m.get("stopped_early", False) == stopped
     assert uid in m["missing"]
