@@ -38,9 +38,16 @@ def binary_or_skip(autopilot: str) -> str:
 
 
 def free_instances(autopilot: str, n: int) -> int:
-    """The first instance >= 5 (PX4 >= 5, <= 9) whose ports are all free, else skip."""
-    top = 10 - n if autopilot == "px4" else 60
-    for first in range(5, top + 1):
+    """The first instance >= 5 (PX4 >= 5, <= 9) whose ports are all free, else skip.
+
+    ArduPilot: each pytest-xdist worker searches a block of its own (gw0 from 5, gw1 from
+    105, ...): two workers probing at the same moment both found instance 5 free, and one
+    SITL then failed to bind SERIAL0 ("bind failed on port 5810").
+    """
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw")
+    start = 5 if autopilot == "px4" else 5 + 100 * (int(worker) if worker.isdigit() else 0)
+    top = 10 - n if autopilot == "px4" else start + 55
+    for first in range(start, top + 1):
         ports = [p for k in range(n) for p in ports_of(autopilot, first + k)]
         if all(port_free(proto, port) for proto, port, _ in ports):
             return first

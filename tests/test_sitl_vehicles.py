@@ -90,7 +90,7 @@ async def test_arducopter_accepts_every_command(tmp_path: Path) -> None:
     binary = os.environ.get("ARDUCOPTER")
     if not binary:
         pytest.skip("ARDUCOPTER is not set")
-    i = 7
+    i = free_instances("ardupilot", 1)
     parm = Path(binary).parents[3] / "Tools/autotest/default_params/copter.parm"
     cmd = [binary, "--model", "quad", "--speedup", "10", "--defaults", str(parm), "-I", str(i),
            "--sysid", str(i + 1), "-w", "--serial0", "tcp:0"]  # fmt: skip
