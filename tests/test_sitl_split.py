@@ -46,6 +46,12 @@ FLYING = (2, 3)
 HANG_S = 60.0  # only against hangs
 
 
+@pytest.fixture
+def arducopter() -> str:
+    """The binary (skips the test without one, before any broker is started)."""
+    return binary_or_skip("ardupilot")
+
+
 @pytest_asyncio.fixture
 async def procs(tmp_path: Path) -> Any:
     ps = Procs(tmp_path)
@@ -65,7 +71,7 @@ def _agent_argv(i: int, sitl: SitlFleet, mqtt_url: str, state: Path) -> list[str
 
 @pytest.mark.asyncio
 async def test_arducopter_agents_killed_in_flight_and_restarted_bring_their_copters_through(
-    mqtt_broker: Any, procs: Procs, tmp_path: Path
+    arducopter: str, mqtt_broker: Any, procs: Procs, tmp_path: Path
 ) -> None:
     """Each kill hits a copter in the air whose agent's latest life is up; the restarted
     agent finds it in the air (on SERIAL0, after the dead client's connection closed),
@@ -74,7 +80,7 @@ async def test_arducopter_agents_killed_in_flight_and_restarted_bring_their_copt
     add up, and each restarted agent came back into service."""
     cfg = SitlConfig(
         autopilot="ardupilot", vehicles=VEHICLES, speedup=SPEEDUP,
-        binary=binary_or_skip("ardupilot"), first_instance=free_instances("ardupilot", VEHICLES),
+        binary=arducopter, first_instance=free_instances("ardupilot", VEHICLES),
         seed=3, workdir=str(tmp_path / "sitl"),
     )  # fmt: skip
     store, state = tmp_path / "fc.sqlite", tmp_path / "state"
