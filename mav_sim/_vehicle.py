@@ -1018,7 +1018,9 @@ class EmulatedVehicle:
             if cmd == M.MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.param2) and it.param2 > 0:
                 self._set_setting("speed_m_s", it.param2)
             if cmd == M.MAV_CMD_DO_GRIPPER and int(it.param2) == M.GRIPPER_ACTION_RELEASE:
-                self.set_param("SIM_PAYLOAD_KG", 0.0)
+                # not set_param: it advances the clock, and this runs inside a step (at the
+                # customer it reached the waypoint again and went past the next leg)
+                self.payload_kg = self.params["SIM_PAYLOAD_KG"] = 0.0
                 if self.profile.name == "ardupilot":
                     self._say("Gripper Released")
             self._set_current(self.mission_current + 1)  # a DO command is done at once

@@ -314,6 +314,48 @@ def check_replan(seen: dict[str, object]) -> None:
     assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]
 
 
+async def fly_delivery(url: str, speedup: float) -> dict[str, object]:
+    """The agent's delivery as a mission, flown to its end: the customer 250 m out with the
+    parcel's release there (DO_GRIPPER), home descending to 2 m, land. Where and how high
+    each leg began (MISSION_CURRENT on request), and where it landed."""
+    seen: dict[str, object] = {}
+    async with MavlinkVehicle.from_url(url, link_config=LinkConfig(speedup=speedup)) as v:
+        await v.wait_ready(120)
+        h = v.home
+        far = offset_m(h[0], h[1], 250.0, 0.0)
+        await v.upload_mission(
+            [
+                Waypoint(*far, 12.0, release=True),
+                Waypoint(h[0], h[1], 2.0),
+                Waypoint(h[0], h[1], 0.0, land=True),
+            ]
+        )
+        await climb_and_start(v)
+        legs: dict[int, tuple[float, float]] = {}
+        async with asyncio.timeout(240):
+            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
+                leg = await v.refresh_mission_index()
+                p = v.position
+                if leg is not None and leg not in legs:
+                    legs[leg] = (distance_m(p.lat_deg, p.lon_deg, h[0], h[1]), p.relative_alt_m)
+                await asyncio.sleep(0.1)
+        p = v.position
+        seen["legs"] = legs
+        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
+    return seen
+
+
+def check_delivery(seen: dict[str, object]) -> None:
+    """:func:`fly_delivery` flew every leg, as ArduCopter SITL does: home from the customer
+    (leg 1, descending on the way), then down from 2 m over home (leg 2)."""
+    legs: Any = seen["legs"]
+    assert list(legs) == [0, 1, 2], seen
+    assert legs[1][0] > 200.0, seen  # the way home began at the customer
+    # the landing, over home (as sampled: ~1 sim s apart) and from the home leg's 2 m
+    assert legs[2][0] < 20.0 and legs[2][1] < 3.5, seen
+    assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]
+
+
 async def climb_and_start(v: Any) -> None:
     """Arm, take off to 12 m, and start the uploaded mission once there."""
     await v.arm()

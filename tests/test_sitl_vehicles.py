@@ -20,7 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sitl_tools import check_mission, check_replan, fly_mission, free_instances, replan_in_flight
+from sitl_tools import (
+    check_delivery,
+    check_mission,
+    check_replan,
+    fly_delivery,
+    fly_mission,
+    free_instances,
+    replan_in_flight,
+)
 
 from fleet_controller.core.errors import CommandRejected
 from fleet_controller.testing import distance_m, offset_m
@@ -143,3 +151,8 @@ async def test_px4_sih_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
 @pytest.mark.asyncio
 async def test_arducopter_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
     check_replan(await _on_arducopter(tmp_path, free_instances("ardupilot", 1), replan_in_flight))
+
+
+@pytest.mark.asyncio
+async def test_arducopter_flies_every_leg_of_a_delivery(tmp_path: Path) -> None:
+    check_delivery(await _on_arducopter(tmp_path, free_instances("ardupilot", 1), fly_delivery))

@@ -193,3 +193,20 @@ async def test_a_mission_replaced_in_flight_turns_at_its_new_first_leg(
     async with mav_sim.EmulatedFleet(cfg) as fleet:
         seen = await replan_in_flight(fleet.endpoints[0].pymavlink_url, 10.0)
     check_replan(seen)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_a_delivery_mission_flies_its_way_home_after_the_release(
+    udp_ports, autopilot: str
+) -> None:
+    """Real (ArduCopter SITL, ``test_arducopter_flies_every_leg_of_a_delivery``): after the
+    release at the customer the copter flies the home leg, descending to its 2 m, and lands
+    from there. The emulator released the parcel (a parameter change that advances the
+    vehicle's clock) inside its own integration step, went past the home leg and landed from
+    the cruise altitude."""
+    from sitl_tools import check_delivery, fly_delivery
+
+    cfg = mav_sim.EmulatorConfig(autopilot=autopilot, speedup=10.0, boot_s=0.0, port=udp_ports(1))
+    async with mav_sim.EmulatedFleet(cfg) as fleet:
+        seen = await fly_delivery(fleet.endpoints[0].pymavlink_url, 10.0)
+    check_delivery(seen)
