@@ -38,9 +38,16 @@ def binary_or_skip(autopilot: str) -> str:
 
 
 def free_instances(autopilot: str, n: int) -> int:
-    """The first instance >= 5 (PX4 >= 5, <= 9) whose ports are all free, else skip."""
-    top = 10 - n if autopilot == "px4" else 60
-    for first in range(5, top + 1):
+    """The first instance >= 5 (PX4 >= 5, <= 9) whose ports are all free, else skip.
+
+    ArduPilot: each pytest-xdist worker searches a block of its own (gw0 from 5, gw1 from
+    105, ...): two workers probing at the same moment both found instance 5 free, and one
+    SITL then failed to bind SERIAL0 ("bind failed on port 5810").
+    """
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw")
+    start = 5 if autopilot == "px4" else 5 + 100 * (int(worker) if worker.isdigit() else 0)
+    top = 10 - n if autopilot == "px4" else start + 55
+    for first in range(start, top + 1):
         ports = [p for k in range(n) for p in ports_of(autopilot, first + k)]
         if all(port_free(proto, port) for proto, port, _ in ports):
             return first
@@ -304,6 +311,48 @@ async def replan_in_flight(url: str, speedup: float) -> dict[str, object]:
 def check_replan(seen: dict[str, object]) -> None:
     """:func:`replan_in_flight` turned at the new first leg and landed at home."""
     assert 70.0 < float(seen["farthest_m"]) < 100.0, seen  # type: ignore[arg-type]
+    assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]
+
+
+async def fly_delivery(url: str, speedup: float) -> dict[str, object]:
+    """The agent's delivery as a mission, flown to its end: the customer 250 m out with the
+    parcel's release there (DO_GRIPPER), home descending to 2 m, land. Where and how high
+    each leg began (MISSION_CURRENT on request), and where it landed."""
+    seen: dict[str, object] = {}
+    async with MavlinkVehicle.from_url(url, link_config=LinkConfig(speedup=speedup)) as v:
+        await v.wait_ready(120)
+        h = v.home
+        far = offset_m(h[0], h[1], 250.0, 0.0)
+        await v.upload_mission(
+            [
+                Waypoint(*far, 12.0, release=True),
+                Waypoint(h[0], h[1], 2.0),
+                Waypoint(h[0], h[1], 0.0, land=True),
+            ]
+        )
+        await climb_and_start(v)
+        legs: dict[int, tuple[float, float]] = {}
+        async with asyncio.timeout(240):
+            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
+                leg = await v.refresh_mission_index()
+                p = v.position
+                if leg is not None and leg not in legs:
+                    legs[leg] = (distance_m(p.lat_deg, p.lon_deg, h[0], h[1]), p.relative_alt_m)
+                await asyncio.sleep(0.1)
+        p = v.position
+        seen["legs"] = legs
+        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
+    return seen
+
+
+def check_delivery(seen: dict[str, object]) -> None:
+    """:func:`fly_delivery` flew every leg, as ArduCopter SITL does: home from the customer
+    (leg 1, descending on the way), then down from 2 m over home (leg 2)."""
+    legs: Any = seen["legs"]
+    assert list(legs) == [0, 1, 2], seen
+    assert legs[1][0] > 200.0, seen  # the way home began at the customer
+    # the landing, over home (as sampled: ~1 sim s apart) and from the home leg's 2 m
+    assert legs[2][0] < 20.0 and legs[2][1] < 3.5, seen
     assert float(seen["landed_from_home_m"]) < 5.0, seen  # type: ignore[arg-type]
 
 
