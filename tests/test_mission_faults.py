@@ -96,7 +96,16 @@ CASES = [
     ("ardupilot", ("mode", "RTL"), {}, True, "outbound:mode_changed", "wait"),
     ("px4", ("mode", "AUTO.RTL"), {}, True, "outbound:mode_changed", "wait"),
     ("px4", ("battery_failsafe",), {"action": "RTL"}, True, "outbound:mode_changed", "wait"),
-    ("ardupilot", ("gcs_loss",), {"action": "LAND"}, True, "outbound:mode_changed", "lost"),
+    # (LAND at 25x is down in well under a wall second: a loaded agent may see the vehicle
+    # landed before it sees the mode that took it there; either way the mission ended)
+    (
+        "ardupilot",
+        ("gcs_loss",),
+        {"action": "LAND"},
+        True,
+        "outbound:mode_changed|outbound:landed",
+        "lost",
+    ),
     # a disarmed vehicle falls: mav_sim, as the real ones, says EMERGENCY at once
     ("px4", ("disarm",), {}, True, "outbound:emergency|outbound:disarmed_in_air", "lost"),
     (

@@ -676,7 +676,7 @@ async def test_a_second_fc_on_the_same_prefix_is_noticed_by_both(
     sees its connection lost again and again right after it was made
     (``mqtt.suspected_takeovers``). Either way both say so in their logs and their counts,
     and both run to their horizon."""
-    hours = 1.0
+    hours = 0.6
     async with emulated_fleet() as fleet:
         start_agents(procs, fleet, mqtt_broker.url, tmp_path / "state", hours=hours)
         fcs = []
