@@ -40,13 +40,20 @@ def binary_or_skip(autopilot: str) -> str:
 def free_instances(autopilot: str, n: int) -> int:
     """The first instance >= 5 (PX4 >= 5, <= 9) whose ports are all free, else skip.
 
-    ArduPilot: each pytest-xdist worker searches a block of its own (gw0 from 5, gw1 from
-    105, ...): two workers probing at the same moment both found instance 5 free, and one
-    SITL then failed to bind SERIAL0 ("bind failed on port 5810").
+    Each pytest-xdist worker searches a block of its own: two workers probing at the same
+    moment both found instance 5 free, and one SITL then failed to bind SERIAL0 ("bind
+    failed on port 5810"). ArduPilot: gw0 from 5, gw1 from 105, ... PX4 has only instances
+    0-9 with an offboard port of their own (14540 + N; above 9 all send to 14549), so its
+    5-9 are shared out: with 2 workers gw0 has 5-6 and gw1 7-9.
     """
     worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw")
-    start = 5 if autopilot == "px4" else 5 + 100 * (int(worker) if worker.isdigit() else 0)
-    top = 10 - n if autopilot == "px4" else start + 55
+    w = int(worker) if worker.isdigit() else 0
+    if autopilot == "px4":
+        workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+        start, top = 5 + 5 * w // workers, 5 + 5 * (w + 1) // workers - n
+    else:
+        start = 5 + 100 * w
+        top = start + 55
     for first in range(start, top + 1):
         ports = [p for k in range(n) for p in ports_of(autopilot, first + k)]
         if all(port_free(proto, port) for proto, port, _ in ports):

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import sitl_tools
 from sitl_fakes import write_fake
 
 from energy import endurance_s
@@ -35,9 +36,11 @@ pytestmark = pytest.mark.network
 
 
 def free_instances(autopilot: str, n: int, start: int = 20) -> int:
-    """First instance number >= ``start`` whose ``n`` instances' ports are all free."""
-    limit = 10 - n if autopilot == "px4" else 500
-    for first in range(start if autopilot == "ardupilot" else 5, limit + 1):
+    """First instance number >= ``start`` whose ``n`` instances' ports are all free (PX4:
+    in this xdist worker's block, as the tests against real SITL)."""
+    if autopilot == "px4":
+        return sitl_tools.free_instances("px4", n)
+    for first in range(start, 500 + 1):
         if all(
             port_free(proto, port)
             for k in range(n)

@@ -86,7 +86,7 @@ async def test_px4_sih_accepts_every_command(tmp_path: Path) -> None:
     binary = os.environ.get("PX4_SITL")
     if not binary:
         pytest.skip("PX4_SITL is not set")
-    n = 7
+    n = free_instances("px4", 1)
     env = {**os.environ, "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim",
            "PX4_SIM_SPEED_FACTOR": "5", "PX4_PARAM_SIM_BAT_ENABLE": "1"}  # fmt: skip
     with _started([binary, "-d", "-i", str(n)], tmp_path, env):
