@@ -1,8 +1,10 @@
-"""Issue 13 against a real autopilot (``-m sitl``; skipped unless $ARDUCOPTER points at
-ArduCopter's SITL binary): ``fleet fc`` and one ``fleet agent`` per copter over a private
-broker, the copters ArduCopter SITL started by the launcher (agents on SERIAL0, the charger
-on SERIAL1). Agents are SIGKILLed in flight and restarted 0.3 s later with the same
-``--state-dir``, as ``tests/test_split.py`` does against the emulator.
+"""Issue 13 against a real autopilot (``-m sitl``; each case skipped unless $ARDUCOPTER
+points at ArduCopter's SITL binary, or $PX4_SITL at PX4's ``px4`` (SIH)): ``fleet fc`` and
+one ``fleet agent`` per copter over a private broker, the copters SITL started by the
+launcher (ArduCopter: agents on SERIAL0, the charger on SERIAL1; PX4: agents on the
+offboard link's UDP 14540 + N, the charger on the GCS link). Agents are SIGKILLed in flight
+and restarted 0.3 s later with the same ``--state-dir``, as ``tests/test_split.py`` does
+against the emulator.
 
 What ArduCopter adds: a TCP serial port serves one client at a time, so the restarted
 agent's link is served only once SITL has seen the old connection close; streams asked for
@@ -34,8 +36,9 @@ from fleet_controller.transports.store import OrderStore
 pytestmark = [pytest.mark.sitl, pytest.mark.network, pytest.mark.slow]
 
 VEHICLES = 2
-SPEEDUP = 10.0
-HOURS = 0.12  # 432 sim s: 43 wall s after the copters are ready
+#: PX4 SIH at 5x, as the other PX4 SITL tests (ArduCopter runs at 10x)
+SPEEDUPS = {"ardupilot": 10.0, "px4": 5.0}
+HOURS = 0.12  # 432 sim s: 43 wall s at 10x after the copters are ready
 KILLS = 3
 #: short deliveries (SITL cruises at ~10 m/s): 40-80 sim s a flight, an order per 30 sim s
 EXPERIMENT = ["--uavs", str(VEHICLES), "--seed", "3", "--tau", "0.5", "--distance-range",
@@ -44,12 +47,17 @@ ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
 #: IN_AIR, TAKEOFF (not LANDING: a restarted agent would find that copter on the ground)
 FLYING = (2, 3)
 HANG_S = 60.0  # only against hangs
+#: wall seconds each agent has at SIGTERM to bring its copter down (its own limit is 60 s).
+#: PX4 flies RTL at 30 m and ~5 m/s: from a customer 357 m out it landed 151 sim s after
+#: the RTL, 30 s wall at 5x, and an agent SIGKILLed at 30 s printed no counts
+STOP_S = {"ardupilot": 30.0, "px4": 60.0}
 
 
-@pytest.fixture
-def arducopter() -> str:
-    """The binary (skips the test without one, before any broker is started)."""
-    return binary_or_skip("ardupilot")
+@pytest.fixture(params=["ardupilot", "px4"])
+def autopilot(request: pytest.FixtureRequest) -> tuple[str, str]:
+    """The autopilot and its binary (skips that case without one, before any broker is
+    started)."""
+    return request.param, binary_or_skip(request.param)
 
 
 @pytest_asyncio.fixture
@@ -64,23 +72,26 @@ async def procs(tmp_path: Path) -> Any:
 def _agent_argv(i: int, sitl: SitlFleet, mqtt_url: str, state: Path) -> list[str]:
     return [
         "agent", "--uav-id", str(i), "--mavlink", sitl.instances[i].url, "--mqtt", mqtt_url,
-        "--speedup", str(SPEEDUP), "--state-dir", str(state), "--hours", str(HOURS),
+        "--speedup", str(sitl.config.speedup), "--state-dir", str(state), "--hours", str(HOURS),
         "--cruise-alt", "15", *EXPERIMENT,
     ]  # fmt: skip
 
 
 @pytest.mark.asyncio
-async def test_arducopter_agents_killed_in_flight_and_restarted_bring_their_copters_through(
-    arducopter: str, mqtt_broker: Any, procs: Procs, tmp_path: Path
+async def test_agents_killed_in_flight_and_restarted_bring_their_copters_through(
+    autopilot: tuple[str, str], mqtt_broker: Any, procs: Procs, tmp_path: Path
 ) -> None:
     """Each kill hits a copter in the air whose agent's latest life is up; the restarted
-    agent finds it in the air (on SERIAL0, after the dead client's connection closed),
+    agent finds it in the air (ArduCopter: on SERIAL0, after the dead client's connection
+    closed; PX4: on the offboard port the dead agent listened on),
     resumes the mission or watches it home, and reports the order once. At the end: every
     copter landed at home and disarmed, no order lost or delivered twice, the FC's counts
     add up, and each restarted agent came back into service."""
+    name, binary = autopilot
+    speedup = SPEEDUPS[name]
     cfg = SitlConfig(
-        autopilot="ardupilot", vehicles=VEHICLES, speedup=SPEEDUP,
-        binary=arducopter, first_instance=free_instances("ardupilot", VEHICLES),
+        autopilot=name, vehicles=VEHICLES, speedup=speedup,
+        binary=binary, first_instance=free_instances(name, VEHICLES),
         seed=3, workdir=str(tmp_path / "sitl"),
     )  # fmt: skip
     store, state = tmp_path / "fc.sqlite", tmp_path / "state"
@@ -96,7 +107,7 @@ async def test_arducopter_agents_killed_in_flight_and_restarted_bring_their_copt
         lives = dict.fromkeys(range(VEHICLES), 1)
         fc = procs.spawn(
             "fc", "fc", "--mqtt", mqtt_broker.url, "--store", str(store), "--speedup",
-            str(SPEEDUP), "--hours", str(HOURS), "--json", *EXPERIMENT,
+            str(speedup), "--hours", str(HOURS), "--json", *EXPERIMENT,
         )  # fmt: skip
 
         def up(i: int) -> bool:  # its latest life is up and has taken over the copter
@@ -136,16 +147,16 @@ async def test_arducopter_agents_killed_in_flight_and_restarted_bring_their_copt
             kills[-1]["resumed_after_s"] = round(time.monotonic() - respawn, 2)
             err = (tmp_path / f"agent{uid}.err").read_text(errors="replace")
             kills[-1]["found"] = err.rsplit("starting with the vehicle ", 1)[1].split(";")[0]
-        rc = await procs.wait(fc, HOURS * 3600 / SPEEDUP + HANG_S)
+        rc = await procs.wait(fc, HOURS * 3600 / speedup + HANG_S)
         assert rc == 0, procs.log("fc")
-        await procs.stop_all()  # SIGTERM: each agent brings its copter down and prints counts
+        # SIGTERM: each agent brings its copter down and prints counts
+        await procs.stop_all(STOP_S[name])
         down = await _all_down(sitl)
-    serial0 = [
-        (Path(inst.workdir) / "ardupilot.log").read_text(errors="replace")
-        for inst in sitl.instances
+    sitl_logs = [
+        (Path(inst.workdir) / f"{name}.log").read_text(errors="replace") for inst in sitl.instances
     ]
     m = fc_result(procs, "fc")
-    print(f"kills: {kills}; FC: {m['orders']} orders, {m['delivered']} delivered, "
+    print(f"{name} kills: {kills}; FC: {m['orders']} orders, {m['delivered']} delivered, "
           f"{m['aborted']} aborted, {m['lost']} lost, {m['pending']} pending")  # fmt: skip
     assert len(kills) == KILLS, kills
     assert sum(k["found"].startswith("in the air") for k in kills) >= KILLS - 1, kills
@@ -173,8 +184,9 @@ async def test_arducopter_agents_killed_in_flight_and_restarted_bring_their_copt
         assert not (state / f"uav-{uid:02d}.mission.json.bad").exists()
         last_kill = max(j for j, k in enumerate(kills) if k["uav"] == uid)
         assert _back_in_service(obs, uid, after_kill=last_kill, kills=kills), kills
-        # SITL served every life on SERIAL0 (the launcher's probe, then one per life)
-        assert serial0[uid].count("New connection on SERIAL0") >= 1 + lives[uid], serial0[uid]
+        if name == "ardupilot":  # SERIAL0 served every life (the launcher's probe, then one each)
+            log = sitl_logs[uid]
+            assert log.count("New connection on SERIAL0") >= 1 + lives[uid], log
 
 
 async def _all_down(sitl: SitlFleet) -> list[bool]:

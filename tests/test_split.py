@@ -106,11 +106,12 @@ class Procs:
                 raise AssertionError(f"hang: {name} never got ready: {self.log(name)}")
             await asyncio.sleep(0.1)
 
-    async def stop_all(self) -> None:
+    async def stop_all(self, grace_s: float = 30.0) -> None:
+        """SIGTERM every process still running; SIGKILL what is left after ``grace_s``."""
         for p in self.procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + grace_s
         for p in self.procs:
             while p.poll() is None and time.monotonic() < deadline:
                 await asyncio.sleep(0.05)
