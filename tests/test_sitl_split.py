@@ -15,10 +15,13 @@ flies it alone); a landed copter disarms itself and stays in AUTO.
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import json
 import random
 import signal
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,10 +57,15 @@ STOP_S = {"ardupilot": 30.0, "px4": 60.0}
 
 
 @pytest.fixture(params=["ardupilot", "px4"])
-def autopilot(request: pytest.FixtureRequest) -> tuple[str, str]:
+def autopilot(request: pytest.FixtureRequest) -> Iterator[tuple[str, str]]:
     """The autopilot and its binary (skips that case without one, before any broker is
-    started)."""
-    return request.param, binary_or_skip(request.param)
+    started). One case at a time over all xdist workers (a file lock): run side by side on
+    2 cores, both failed (PX4 left DO_SET_MODE unacknowledged for 20 tries; a restarted
+    ArduCopter agent was up 9.6 s after its spawn and found its copter landed)."""
+    binary = binary_or_skip(request.param)
+    with open(Path(tempfile.gettempdir()) / "fleet-tests-sitl-kill.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield request.param, binary
 
 
 @pytest_asyncio.fixture
