@@ -77,6 +77,11 @@ class Battery:
         self._soc -= rate * dt_s
         self.consumed_wh += float(power_w(payload_kg, self.params)) * dt_s / 3600.0
 
+    def run_out(self) -> None:
+        """The charge is gone (a flight cut at the instant it ran out leaves a few 1e-17 %
+        either side of 0 in floats: it is 0)."""
+        self._soc = 0.0
+
     def time_to_charge_to(self, soc_percent: float) -> float:
         """Seconds of charging until the SoC reaches ``soc_percent`` (``inf`` for 100)."""
         return float(charging_time_s(self._soc, soc_percent, self.params))

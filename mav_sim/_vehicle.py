@@ -585,6 +585,7 @@ class EmulatedVehicle:
             self.battery.discharge(step, self.payload_kg)
             self.consumed_mah += self.current_a * step / 3.6
         if dying:
+            self.battery.run_out()
             self._lose("Battery empty")
             return step
         if threshold is not None:
