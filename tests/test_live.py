@@ -114,13 +114,12 @@ def test_ctrl_c_stops_cleanly_and_prints_the_summary() -> None:
 async def test_twin_agreement_with_the_fast_simulator() -> None:
     """Same seeds and configuration in both modes: statistically the same outcome."""
     seeds = (0, 1)
-    sim_runs, live_runs = [], []
-    for seed in seeds:
-        cfg = SimConfig(uavs=6, tau_min=5.0, seed=seed, xi=0.55, weeks=3.0 / 168)
-        sim_runs.append(run_trial(cfg))
-        live_runs.append(
-            await asyncio.wait_for(run_live(LiveConfig(sim=cfg, hours=3.0, speedup=500)), 120)
-        )
+    cfgs = [SimConfig(uavs=6, tau_min=5.0, seed=s, xi=0.55, weeks=3.0 / 168) for s in seeds]
+    sim_runs = [run_trial(cfg) for cfg in cfgs]
+    # both live runs side by side (each is a few % of a core at 500x)
+    live_runs = await asyncio.wait_for(
+        asyncio.gather(*(run_live(LiveConfig(sim=c, hours=3.0, speedup=500)) for c in cfgs)), 120
+    )
     for key in ("delivered", "aborted"):
         a = sum(r[key] for r in sim_runs)
         b = sum(r[key] for r in live_runs)
