@@ -304,14 +304,14 @@ async def replan_in_flight(url: str, speedup: float) -> dict[str, object]:
         await v.upload_mission([Waypoint(*offset_m(h[0], h[1], 80.0, 0.0), 12.0), *home_legs])
         seen["mode_replanned"] = v.status.mode
         farthest = 0.0
-        async with asyncio.timeout(240):
-            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
-                p = v.position
-                farthest = max(farthest, distance_m(p.lat_deg, p.lon_deg, h[0], h[1]))
-                await asyncio.sleep(0.1)
-        p = v.position
+
+        async def sample() -> None:
+            nonlocal farthest
+            p = v.position
+            farthest = max(farthest, distance_m(p.lat_deg, p.lon_deg, h[0], h[1]))
+
+        seen["landed_from_home_m"] = await until_landed(v, sample)
         seen["farthest_m"] = farthest
-        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
     return seen
 
 
@@ -339,17 +339,27 @@ async def fly_delivery(url: str, speedup: float) -> dict[str, object]:
         )
         await climb_and_start(v)
         legs: dict[int, tuple[float, float]] = {}
-        async with asyncio.timeout(240):
-            while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
-                leg = await v.refresh_mission_index()
-                p = v.position
-                if leg is not None and leg not in legs:
-                    legs[leg] = (distance_m(p.lat_deg, p.lon_deg, h[0], h[1]), p.relative_alt_m)
-                await asyncio.sleep(0.1)
-        p = v.position
+
+        async def sample() -> None:
+            leg = await v.refresh_mission_index()
+            p = v.position
+            if leg is not None and leg not in legs:
+                legs[leg] = (distance_m(p.lat_deg, p.lon_deg, h[0], h[1]), p.relative_alt_m)
+
+        seen["landed_from_home_m"] = await until_landed(v, sample)
         seen["legs"] = legs
-        seen["landed_from_home_m"] = distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
     return seen
+
+
+async def until_landed(v: Any, sample: Any, timeout_s: float = 240.0) -> float:
+    """Call ``sample()`` every 0.1 s until the vehicle is on the ground and disarmed; how far
+    from home (m) it came down."""
+    async with asyncio.timeout(timeout_s):
+        while v.status.armed or v.status.landed is not LandedState.ON_GROUND:
+            await sample()
+            await asyncio.sleep(0.1)
+    p, h = v.position, v.home
+    return distance_m(p.lat_deg, p.lon_deg, h[0], h[1])
 
 
 def check_delivery(seen: dict[str, object]) -> None:
