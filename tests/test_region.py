@@ -203,12 +203,19 @@ async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path)
         assert sum(s.status == "delivered" for s in stored) == f["delivered"]
 
 
+@pytest.mark.parametrize("shortcuts", [False, True], ids=["plain", "large-fleet"])
 @pytest.mark.parametrize("strategy", ["least-confident", "reservation", "oracle"])
-def test_feeding_orders_one_by_one_replays_the_trial_exactly(strategy: str) -> None:
+def test_feeding_orders_one_by_one_replays_the_trial_exactly(
+    strategy: str, shortcuts: bool, monkeypatch
+) -> None:
     """The auction's driver feeds each FC its orders as they arrive, asking for an offer
-    first; fed the paper's own orders, a cell gives the paper's record."""
-    from fleet_controller.sim import Simulation
+    first; fed the paper's own orders, a cell gives the paper's record (also with a large
+    fleet's lists of earliest starts and screened auctions, forced here)."""
+    from fleet_controller.sim import Simulation, engine
 
+    if shortcuts:
+        monkeypatch.setattr(engine, "_list_length", lambda uavs: 3)
+        monkeypatch.setattr(engine, "_SCREEN_FROM", 1)
     cfg = SimConfig(tau_min=20.0, seed=4, weeks=0.5, strategy=strategy)
     t, d, m, b = order_schedule(cfg)
     sim = Simulation(cfg, schedule=tuple(x[:0] for x in (t, d, m, b)))

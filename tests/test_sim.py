@@ -8,7 +8,7 @@ import pytest
 from fleet_controller.core.config import SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.metrics import METRIC_KEYS
-from fleet_controller.sim import Simulation, run_trial
+from fleet_controller.sim import Simulation, engine, run_trial
 
 DAY = 1 / 7
 
@@ -183,19 +183,25 @@ def test_export_policies_and_start_from_them(tmp_path) -> None:
         Simulation(SimConfig(weeks=DAY, policies=str(bad)))
 
 
+@pytest.mark.parametrize("lists", [0, 3], ids=["min", "lists"])
 @pytest.mark.parametrize(
     ("strategy", "preset"),
     [("least-confident", "paper"), ("most-confident", "authors"), ("threshold-60", "paper"),
      ("reservation", "paper"), ("oracle", "authors")],
 )  # fmt: skip
-def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(strategy, preset) -> None:
+def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(
+    strategy, preset, lists, monkeypatch
+) -> None:
     """The queue in queue order and each order's earliest start over the waiting UAVs, as
-    the slot search reads them, stay what they are by definition at every step."""
+    the slot search reads them, stay what they are by definition at every step; so do the
+    lists of the earliest starts a large fleet keeps (here forced on a small one)."""
+    monkeypatch.setattr(engine, "_list_length", lambda uavs: lists)
     cfg = SimConfig.from_mapping(
         {"strategy": strategy, "seed": 3, "weeks": 0.5, "tau_min": 15.0, "uavs": 25},
         preset=preset,
     )
     sim = Simulation(cfg)
+    made = 0
     checked = 0
     closers: set[int] = set()
     for stop in np.linspace(0.01, 0.5, 40) * 7 * 24 * 3600:
@@ -209,6 +215,20 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(strategy, 
         for q, oid in enumerate(ids):
             want = min((sim._ea[i, oid] for i in general), default=np.inf)
             assert sim._qa[q] == want
+            listed = sim._kc[oid] if lists else -1
+            if listed >= 0:  # the `listed` earliest starts, in order, and who they are
+                made += 1
+                starts = sorted(sim._ea[i, oid] for i in general)
+                kv, ki = sim._kv[:, oid], sim._ki[:, oid]
+                assert kv[:listed].tolist() == starts[:listed]
+                assert [sim._ea[i, oid] for i in ki[:listed]] == starts[:listed]
+                assert set(ki[:listed].tolist()) <= set(general)
+                others = [sim._ea[i, oid] for i in general if i not in ki[:listed]]
+                if listed:
+                    assert all(v >= kv[listed - 1] for v in others)
+                if sim._kall[oid]:
+                    assert all(v == np.inf for v in others)
+                assert listed or sim._kall[oid]
             # windows open now that close later: every one is seen through _closers
             ends = [sim._tb[i, oid] for i in general if sim._ta[i, oid] == -np.inf]
             want = max((e for e in ends if np.isfinite(e)), default=-np.inf)
@@ -218,3 +238,43 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(strategy, 
         checked += n
     assert checked > 100
     assert closers or strategy != "most-confident"
+    assert made > 100 or not lists or strategy == "threshold-60"
+
+
+def _events(cfg: SimConfig) -> tuple[list, list]:
+    r = Simulation(cfg, record_events=True).run()
+    return r.events, r.policies
+
+
+@pytest.mark.parametrize("preset", ["paper", "authors"])
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_large_fleet_shortcuts_change_nothing(strategy: str, preset: str, monkeypatch) -> None:
+    """Lists of each order's earliest starts and auctions screened as vectors (what a large
+    fleet uses, forced here on a small one) give exactly the plain event log, and so does
+    screening with a vector exp that is off by far more than a last bit."""
+    cfg = SimConfig.from_mapping(
+        {"strategy": strategy, "seed": 1, "weeks": 0.3, "tau_min": 6.0, "uavs": 12},
+        preset=preset,
+    )
+    monkeypatch.setattr(engine, "_list_length", lambda uavs: 0)
+    monkeypatch.setattr(engine, "_SCREEN_FROM", 10**9)
+    plain = _events(cfg)
+    assert sum(e[1] == "award" for e in plain[0]) > 100
+    monkeypatch.setattr(engine, "_list_length", lambda uavs: 2)
+    monkeypatch.setattr(engine, "_SCREEN_FROM", 1)
+    assert _events(cfg) == plain
+    flip = iter(np.random.default_rng(0).choice([-1.0, 1.0], 10**7) * 1e-12)
+    monkeypatch.setattr(engine, "_vexp", lambda x: np.exp(x) * (1.0 + next(flip)))
+    assert _events(cfg) == plain
+
+
+def test_a_large_fleet_takes_the_shortcuts_and_the_same_decisions(monkeypatch) -> None:
+    """300 UAVs under a backlog use both shortcuts by default, with the plain results."""
+    cfg = SimConfig(strategy="least-confident", seed=2, weeks=0.04, tau_min=0.5, uavs=300)
+    sim = Simulation(cfg, record_events=True)
+    assert sim._K > 0 and engine._SCREEN_FROM < 300
+    fast = sim.run()
+    assert fast.metrics["pending"] > 50
+    monkeypatch.setattr(engine, "_list_length", lambda uavs: 0)
+    monkeypatch.setattr(engine, "_SCREEN_FROM", 10**9)
+    assert _events(cfg) == (fast.events, fast.policies)

@@ -26,6 +26,13 @@ A search is a few vector operations over the queue, and a landing computes the U
 windows for the whole queue at once: no Python loop over the queue, and none over the
 fleet but the one that asks the UAVs inside their windows at an auction.
 
+A large fleet (``_LISTS_FROM`` UAVs) also keeps, for each queued order whose earliest UAV
+left once, a short list of its earliest starts (``_kv``): the next departures take their
+UAV off the lists instead of reducing the whole fleet's windows again for every order they
+were the earliest for. Its auctions (``_SCREEN_FROM`` UAVs asked) score the learned
+policies' bids as vectors first and do the exact arithmetic below only for the UAVs that
+may win or are near the edge of a decision (:meth:`Simulation._screened_bids`).
+
 At an auction the simulator computes the bid of each UAV with a learned policy itself, with
 :meth:`~fleet_controller.core.policy.LinearSvmPolicy.bid`'s arithmetic in the same order
 (so the same floats), picks the best immediate bid by the FC's rule
@@ -55,7 +62,7 @@ import numpy as np
 
 import energy
 from fleet_controller.core.agent import UavAgent
-from fleet_controller.core.auction import best_immediate
+from fleet_controller.core.auction import WinnerRule, best_immediate
 from fleet_controller.core.config import WEEK_S, SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.fc import FulfilmentCentre
@@ -91,6 +98,24 @@ _BELOW_FULL = math.nextafter(100.0, 0.0)
 
 #: Bid windows are computed ahead for this many future orders.
 _CHUNK = 64
+
+
+def _list_length(uavs: int) -> int:
+    """How many of the earliest starts of each queued order are kept (``Simulation._kv``):
+    a longer list is emptied by departures less often, and costs more to keep. ``0``: no
+    lists, only the earliest start (``_qa``), computed again over the fleet for the orders
+    a departing UAV was the earliest for: cheaper for a small fleet."""
+    return 0 if uavs < _LISTS_FROM else max(2, min(16, uavs // 16))
+
+
+#: The smallest fleet whose queue keeps lists of its earliest starts (_list_length).
+_LISTS_FROM = 256
+
+#: From how many UAVs asked an auction screens their bids as vectors (_screened_bids), and
+#: how near a score, or a measured SoC to a rounding step, counts as at the edge there.
+_SCREEN_FROM = 64
+_EDGE = 1e-9
+_vexp = np.exp  # (a platform's vector exp may differ from math.exp in the last bit)
 
 _NO_EVENT = (math.inf, 0, -1, 0)
 _RESERVATION = BidKind.RESERVATION.value
@@ -238,6 +263,18 @@ class Simulation:
         # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
+        # For each queued order (by id), the K earliest of those starts in ascending order:
+        # _kv the times, _ki the UAVs (-1: none), _kc how many are listed. Every waiting UAV
+        # that is not listed starts no earlier than the last one listed; _kall: those all
+        # start never (inf). _qa is _kv[0] in queue order. A UAV that leaves is taken off
+        # the lists it is on, and a list it empties is computed again from _ea: a leave
+        # costs the lists, not the fleet times the queue.
+        self._K = _list_length(n)
+        self._kv = np.full((self._K, self._n_orders), np.inf)
+        self._ki = np.full((self._K, self._n_orders), -1, dtype=np.intp)
+        self._kc = np.full(self._n_orders, -1, dtype=np.intp)
+        self._kall = np.ones(self._n_orders, dtype=bool)
+        self._rows = np.arange(self._K)[:, None]
         self._n_q = 0  # the queue's length, as of the last _queued or _dequeued
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
         # Slots the FC cursor still has to skip: applied before the queue is next read or
@@ -261,6 +298,7 @@ class Simulation:
         # (_score_terms), instead of asking its agent for a validated Bid message; None:
         # ask the agent. Read again whenever the UAV starts waiting (it learns in flight).
         self._terms: list[_ScoreTerms | None] = [None] * n
+        self._terms_arr = np.full((n, 11), np.nan)  # the same in rows (NaN: None)
         self._started: float | None = None
         self._week_ends: list[float] = []
         self._wk = 0
@@ -449,7 +487,10 @@ class Simulation:
         UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
-        self._terms[i] = self._score_terms(i)
+        terms = self._terms[i] = self._score_terms(i)
+        self._terms_arr[i] = np.nan if terms is None else terms
+        self._soc0_arr[i] = self._soc0[i]
+        self._t0_arr[i] = self._t0[i]
         self._closing.pop(i, None)
         self._closers.discard(i)
         agent = self.agents[i]
@@ -513,6 +554,8 @@ class Simulation:
                 if np.count_nonzero(sooner):
                     qa[sooner] = ea[sooner]
                     self._hit = None
+                if self._K:
+                    self._enlist(i, ea)
             if i in self._closing or i in self._closers:
                 self._hit = None
             self._wfloor[i] = -np.inf
@@ -534,20 +577,125 @@ class Simulation:
         self._wfloor[i] = np.inf
         self._n_general -= 1
         n = self._n_q
-        if n:
+        if not n:
+            return
+        qids = self._qids[:n]
+        if not self._K:  # the orders i was the earliest for, from the other waiting UAVs
             qa = self._qa[:n]
-            qids = self._qids[:n]
             redo = self._ea[i][qids] == qa
             redo &= qa < np.inf
             redo = redo.nonzero()[0]
             if not redo.size:
                 return
-            if self._n_general:  # over the other waiting UAVs
+            if self._n_general:
                 starts = self._ea.take(qids[redo], axis=1)
                 np.maximum(starts, self._wfloor[:, None], out=starts)
                 qa[redo] = np.minimum.reduce(starts, axis=0)  # (starts.min(axis=0))
             else:
                 qa[redo] = np.inf
+            return
+        qa = self._qa[:n]
+        kc = self._kc[qids]
+        made = kc >= 0
+        # the orders whose list is not made yet and whose earliest UAV was i: make it
+        redo = self._ea[i][qids] == qa
+        redo &= qa < np.inf
+        redo &= ~made
+        redo = redo.nonzero()[0]
+        if redo.size:
+            qa[redo] = self._relist(qids[redo])
+        on = self._ki.take(qids, axis=1) == i  # (K, queue)
+        on &= made
+        cols = np.flatnonzero(on.any(axis=0))
+        if not cols.size:
+            return
+        oids = qids[cols]
+        at = on[:, cols].argmax(axis=0)  # where i is on each list (once)
+        src = self._rows + (self._rows >= at)  # the entries after it move up one
+        last = src == self._K
+        src[last] = 0
+        kv = self._kv[src, oids]
+        ki = self._ki[src, oids]
+        kv[last] = np.inf
+        ki[last] = -1
+        self._kv[:, oids] = kv
+        self._ki[:, oids] = ki
+        kc = kc[cols] - 1
+        self._kc[oids] = kc
+        empty = (kc == 0) & ~self._kall[oids]
+        if empty.any():  # computed again from the other waiting UAVs
+            kv[0, empty] = self._relist(oids[empty])
+        self._qa[cols] = kv[0]
+
+    def _relist(self, oids: np.ndarray) -> np.ndarray:
+        """Compute the lists of orders ``oids`` from the waiting UAVs' windows (``_ea``);
+        their earliest starts."""
+        K = self._K
+        starts = self._ea.take(oids, axis=1)  # (UAVs, orders)
+        np.maximum(starts, self._wfloor[:, None], out=starts)
+        n = starts.shape[0]
+        cols = np.arange(oids.size)
+        if n > K:
+            idx = np.argpartition(starts, K - 1, axis=0)[:K] if K > 1 else starts.argmin(0)[None]
+            vals = starts[idx, cols]
+            if K > 1:
+                order = np.argsort(vals, axis=0, kind="stable")
+                idx = idx[order, cols]
+                vals = vals[order, cols]
+            m = K
+        else:
+            idx = np.argsort(starts, axis=0, kind="stable")
+            vals = starts[idx, cols]
+            m = n
+        listed = vals < np.inf
+        count = np.count_nonzero(listed, axis=0)
+        if m < K:
+            self._kv[m:, oids] = np.inf
+            self._ki[m:, oids] = -1
+        self._kv[:m, oids] = vals
+        np.putmask(idx, ~listed, -1)
+        self._ki[:m, oids] = idx
+        self._kc[oids] = count
+        self._kall[oids] = (count < K) | (n <= K)
+        return vals[0]
+
+    def _enlist(self, i: int, ea: np.ndarray) -> None:
+        """Put UAV ``i``, just waiting, on the lists its starts ``ea`` (queue order) belong
+        to."""
+        n = ea.size
+        qids = self._qids[:n]
+        kc = self._kc[qids]
+        # a start before the last listed one goes on; after it only if nobody else starts
+        last = self._kv[kc - 1, qids]  # (kc = 0: row K-1, inf)
+        go = ea < last
+        go |= self._kall[qids] & (ea < np.inf)
+        go &= kc >= 0  # (a list not made yet is made from _ea, with i's starts, if needed)
+        pos = np.flatnonzero(go)
+        if not pos.size:
+            return
+        oids = qids[pos]
+        v = ea[pos]
+        at = np.count_nonzero(self._kv[:, oids] <= v, axis=0)  # after the equal ones
+        off = at == self._K
+        if off.any():  # a full list of all the UAVs that start, and i starts after them
+            self._kall[oids[off]] = False
+            keep = ~off
+            pos, oids, v, at = pos[keep], oids[keep], v[keep], at[keep]
+            if not pos.size:
+                return
+        rows = self._rows
+        src = rows - (rows > at)  # the entries from there move down one
+        new_kv = self._kv[src, oids]
+        new_ki = self._ki[src, oids]
+        cols = np.arange(oids.size)
+        new_kv[at, cols] = v
+        new_ki[at, cols] = i
+        self._kv[:, oids] = new_kv
+        self._ki[:, oids] = new_ki
+        kc = kc[pos]
+        full = kc == self._K  # the last one drops off: it starts some time
+        self._kall[oids[full]] = False
+        self._kc[oids] = np.minimum(kc + 1, self._K)
 
     def _queued(self, oid: int) -> None:
         """``oid`` just joined the FC's queue (arrived, or back): index it."""
@@ -561,11 +709,13 @@ class Simulation:
             self._qids[q + 1 : n] = self._qids[q : n - 1]
             self._qa[q + 1 : n] = self._qa[q : n - 1]
         self._qids[q] = oid
-        general = self._n_general
         # (np.minimum.reduce is .min() without its Python wrapper: this runs per order)
         self._qa[q] = (
-            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor)) if general else np.inf
+            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor))
+            if self._n_general
+            else np.inf
         )
+        self._kc[oid] = -1  # its list is made when its earliest UAV leaves
         if self._hit is None:
             return
         if self._closers or self._closing:
@@ -728,11 +878,53 @@ class Simulation:
         now: list[tuple[float, int]] = []
         later: list[Bid] = []
         socs: dict[int, float] = {}
+        if len(waiting) >= _SCREEN_FROM:
+            n_now = self._screened_bids(task, t, waiting, now, later, socs)
+        else:
+            self._bids(task, t, waiting, now, later, socs)
+            n_now = len(now)
+        if now:  # select_winner: the immediate bids first, by the FC's rule
+            value, w = best_immediate(now, self.fc.rule)
+            winner = Bid(task_id=task.task_id, uav_id=w, value=value, soc_percent=socs[w])
+            bids = [winner]
+        else:
+            bids = later
+        award = self.fc.resolve(task, bids)
+        if award is None:
+            return
+        self._dequeued(self.fc.queue.position(award.order_id))
+        self._out.add(award.order_id)
+        self.auctions += 1
+        w = award.uav_id
+        winner = bids[0] if len(bids) == 1 else next(b for b in bids if b.uav_id == w)
+        agent = self.agents[w]
+        if self.record_events:
+            n_bids = n_now + len(later)
+            self._log(t, "award", w, award.order_id, (n_bids, round(winner.value, 12)))
+        self._leave(w)
+        if award.kind == _RESERVATION:
+            agent.won(award, socs[w], t, wait_s=winner.value)
+            self._schedule_reservation_check(w, t)
+        else:
+            agent.won(award, socs[w], t)
+            self._take_off(w, t)
+
+    def _bids(
+        self,
+        task: Any,
+        t: float,
+        uavs: list[int],
+        now: list[tuple[float, int]],
+        later: list[Bid],
+        socs: dict[int, float],
+    ) -> None:
+        """The bids of ``uavs`` (waiting) for ``task`` at ``t``: immediate ones to ``now`` as
+        ``(value, UAV)``, the others to ``later``; each UAV's measured SoC to ``socs``."""
         observe = self._observe if self._q > 0 else None
         agents, soc0, t0, tau, exp = self.agents, self._soc0, self._t0, self._tau_c, math.exp
         terms_of = self._terms
         d, m = task.distance_m, task.mass_kg
-        for i in waiting:
+        for i in uavs:
             head = 100.0 - soc0[i]  # _soc_at_fc(i, t), inline
             soc = 100.0 - head * exp(-(t - t0[i]) / tau)
             if head > 0.0 and soc >= 100.0:
@@ -761,31 +953,66 @@ class Simulation:
                     now.append((bid.value, i))
                 else:
                     later.append(bid)
-        if now:  # select_winner: the immediate bids first, by the FC's rule
-            value, w = best_immediate(now, self.fc.rule)
-            winner = Bid(task_id=task.task_id, uav_id=w, value=value, soc_percent=socs[w])
-            bids = [winner]
-        else:
-            bids = later
-        award = self.fc.resolve(task, bids)
-        if award is None:
-            return
-        self._dequeued(self.fc.queue.position(award.order_id))
-        self._out.add(award.order_id)
-        self.auctions += 1
-        w = award.uav_id
-        winner = bids[0] if len(bids) == 1 else next(b for b in bids if b.uav_id == w)
-        agent = self.agents[w]
-        if self.record_events:
-            n_bids = len(now) + len(later)
-            self._log(t, "award", w, award.order_id, (n_bids, round(winner.value, 12)))
-        self._leave(w)
-        if award.kind == _RESERVATION:
-            agent.won(award, socs[w], t, wait_s=winner.value)
-            self._schedule_reservation_check(w, t)
-        else:
-            agent.won(award, socs[w], t)
-            self._take_off(w, t)
+
+    def _screened_bids(
+        self,
+        task: Any,
+        t: float,
+        uavs: list[int],
+        now: list[tuple[float, int]],
+        later: list[Bid],
+        socs: dict[int, float],
+    ) -> int:
+        """:meth:`_bids` for a large pool: the learned policies' scores for the whole pool
+        at once, then :meth:`_bids` itself for the UAVs that may win and those near a bid's
+        edge (a score or a measured SoC close to a step, where the vector arithmetic might
+        round otherwise); so the winner and every UAV's decision are :meth:`_bids`'s.
+        Returns how many immediate bids there are (``now`` holds the ones that may win)."""
+        pool = np.fromiter(uavs, dtype=np.intp, count=len(uavs))
+        terms = self._terms_arr[pool]
+        linear = ~np.isnan(terms[:, 0]) & ~self._reserves[pool]
+        rest = pool[~linear]
+        if rest.size:
+            self._bids(task, t, rest.tolist(), now, later, socs)
+        n_rest = len(now)
+        pool = pool[linear]
+        if not pool.size:
+            return n_rest
+        head = 100.0 - self._soc0_arr[pool]
+        soc = 100.0 - head * _vexp(-(t - self._t0_arr[pool]) / self._tau_c)
+        np.putmask(soc, (head > 0.0) & (soc >= 100.0), _BELOW_FULL)
+        edge = np.zeros(pool.size, dtype=bool)
+        q = self._q
+        if q > 0:  # _observe, and how near each value is to a rounding step
+            x = soc * self._inv_q + 0.5 if self._inv_q else soc / q + 0.5
+            steps = np.floor(x)
+            frac = x - steps
+            edge |= (frac < _EDGE) | (frac > 1.0 - _EDGE)
+            soc = steps / self._inv_q if self._inv_q else steps * q
+        mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, b, norm = terms[linear].T
+        d, m = task.distance_m, task.mass_kg
+        f = (d - mu0) / sg0 * w0 + (m - mu1) / sg1 * w1 + (soc - mu2) / sg2 * w2 + b
+        edge |= np.abs(f) <= _EDGE
+        sure = (f > 0.0) & ~edge
+        n_sure = int(np.count_nonzero(sure))
+        ask = pool[edge].tolist()
+        if n_sure:
+            bidders = pool[sure]
+            if self.strategy.rule is WinnerRule.HIGHEST:  # random bids: every bidder draws
+                ask.extend(bidders.tolist())
+                n_sure = 0
+            else:
+                value = f[sure] / norm[sure]
+                if self.strategy.rule is WinnerRule.LEAST_CONFIDENT:
+                    best = float(value.min())
+                    near = value <= best + _EDGE * max(1.0, abs(best))
+                else:
+                    best = float(value.max())
+                    near = value >= best - _EDGE * max(1.0, abs(best))
+                ask.extend(bidders[near].tolist())
+                n_sure -= int(np.count_nonzero(near))
+        self._bids(task, t, ask, now, later, socs)
+        return len(now) + n_sure
 
     def _score_terms(self, i: int) -> _ScoreTerms | None:
         """What :meth:`_auction` needs to compute UAV ``i``'s bid itself: its learned
@@ -1052,6 +1279,10 @@ class Simulation:
         self._ea = wider(self._ea, math.inf)
         self._eb = wider(self._eb, -math.inf)
         self._offsets = np.arange(new + 1) * self._period
+        self._kv = wider(self._kv, math.inf)
+        self._ki = wider(self._ki, -1).astype(np.intp)
+        self._kc = grown(self._kc, -1).astype(np.intp)
+        self._kall = grown(self._kall, 1).astype(bool)
 
     def _line(self, i: int) -> None:
         """UAV ``i``'s linear policy as a row of :attr:`_lines` (after it learned)."""
