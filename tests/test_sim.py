@@ -233,6 +233,7 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(
             ends = [sim._tb[i, oid] for i in general if sim._ta[i, oid] == -np.inf]
             want = max((e for e in ends if np.isfinite(e)), default=-np.inf)
             assert max((sim._eb[i, oid] for i in sim._closers), default=-np.inf) == want
+            assert sim._qb[q] == want
         assert sim._closers <= set(general)
         closers |= sim._closers
         checked += n

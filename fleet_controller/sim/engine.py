@@ -263,6 +263,8 @@ class Simulation:
         # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
+        # and the latest end of a window open now that closes (max of _eb over _closers)
+        self._qb = np.full(self._n_orders + 1, -np.inf)
         # For each queued order (by id), the K earliest of those starts in ascending order:
         # _kv the times, _ki the UAVs (-1: none), _kc how many are listed. Every waiting UAV
         # that is not listed starts no earlier than the last one listed; _kall: those all
@@ -556,7 +558,12 @@ class Simulation:
                     self._hit = None
                 if self._K:
                     self._enlist(i, ea)
-            if i in self._closing or i in self._closers:
+            if i in self._closers:
+                n = self._n_q
+                qb = self._qb[:n]
+                np.maximum(qb, self._eb[i][self._qids[:n]], out=qb)
+                self._hit = None
+            elif i in self._closing:
                 self._hit = None
             self._wfloor[i] = -np.inf
             self._n_general += 1
@@ -570,6 +577,7 @@ class Simulation:
         self._wait.remove(i)
         self._wmask[i] = False
         self._closing.pop(i, None)
+        closer = i in self._closers
         self._closers.discard(i)
         self._hit = None
         if self._uniform.pop(i, None) is not None:
@@ -577,9 +585,16 @@ class Simulation:
         self._wfloor[i] = np.inf
         self._n_general -= 1
         n = self._n_q
+        qids = self._qids[:n]
+        if closer:  # the window ends it had the latest of, from the others
+            qb = self._qb[:n]
+            redo = self._eb[i][qids] == qb
+            redo &= qb > -np.inf
+            redo = redo.nonzero()[0]
+            if redo.size:
+                qb[redo] = self._latest_end(qids[redo])
         if not n:
             return
-        qids = self._qids[:n]
         if not self._K:  # the orders i was the earliest for, from the other waiting UAVs
             qa = self._qa[:n]
             redo = self._ea[i][qids] == qa
@@ -626,6 +641,14 @@ class Simulation:
         if empty.any():  # computed again from the other waiting UAVs
             kv[0, empty] = self._relist(oids[empty])
         self._qa[cols] = kv[0]
+
+    def _latest_end(self, oids: np.ndarray) -> np.ndarray:
+        """The latest end of a window open now that closes, over ``_closers``, for each of
+        the orders ``oids``."""
+        if not self._closers:
+            return np.full(oids.size, -np.inf)
+        closers = np.fromiter(self._closers, dtype=np.intp, count=len(self._closers))
+        return np.maximum.reduce(self._eb[closers[:, None], oids], axis=0)
 
     def _relist(self, oids: np.ndarray) -> np.ndarray:
         """Compute the lists of orders ``oids`` from the waiting UAVs' windows (``_ea``);
@@ -705,10 +728,16 @@ class Simulation:
         if n > self._qids.size:
             self._qids = np.concatenate((self._qids, np.zeros(n, dtype=np.intp)))
             self._qa = np.concatenate((self._qa, np.zeros(n)))
+            self._qb = np.concatenate((self._qb, np.full(n, -np.inf)))
         if q < n - 1:
             self._qids[q + 1 : n] = self._qids[q : n - 1]
             self._qa[q + 1 : n] = self._qa[q : n - 1]
+            self._qb[q + 1 : n] = self._qb[q : n - 1]
         self._qids[q] = oid
+        if self._closers:
+            self._qb[q] = self._latest_end(self._qids[q : q + 1])[0]
+        else:
+            self._qb[q] = -np.inf
         # (np.minimum.reduce is .min() without its Python wrapper: this runs per order)
         self._qa[q] = (
             np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor))
@@ -732,6 +761,7 @@ class Simulation:
         n = self._n_q = len(self.fc.queue)
         self._qids[q:n] = self._qids[q + 1 : n + 1]
         self._qa[q:n] = self._qa[q + 1 : n + 1]
+        self._qb[q:n] = self._qb[q + 1 : n + 1]
         self._hit = None
 
     def _skip(self) -> None:
@@ -767,8 +797,7 @@ class Simulation:
             times = k0 * period + self._offsets[:n]
             hits = qa <= times
             if self._closers:  # or in a window that is still open then
-                qids = self._qids[:n]
-                ends = np.max([self._eb[i][qids] for i in self._closers], axis=0)
+                ends = self._qb[:n]
                 if p0:
                     ends = np.concatenate((ends[p0:], ends[:p0]))
                 hits |= times <= ends
@@ -866,7 +895,14 @@ class Simulation:
         task = self.fc.announce(t, len(waiting))
         if task is None:
             return
-        if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
+        if len(waiting) >= _SCREEN_FROM:  # (the same UAVs, as an array)
+            pool = self._wmask.copy()
+            if self.skip_idle:
+                pool &= self._ta[:, task.order_id] <= t
+                if self._tb_used:
+                    pool &= self._tb[:, task.order_id] >= t
+            waiting = np.flatnonzero(pool)
+        elif self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta = self._ta[:, task.order_id].tolist()
             if self._tb_used:
                 tb = self._tb[:, task.order_id].tolist()
@@ -878,7 +914,7 @@ class Simulation:
         now: list[tuple[float, int]] = []
         later: list[Bid] = []
         socs: dict[int, float] = {}
-        if len(waiting) >= _SCREEN_FROM:
+        if isinstance(waiting, np.ndarray):
             n_now = self._screened_bids(task, t, waiting, now, later, socs)
         else:
             self._bids(task, t, waiting, now, later, socs)
@@ -958,7 +994,7 @@ class Simulation:
         self,
         task: Any,
         t: float,
-        uavs: list[int],
+        pool: np.ndarray,
         now: list[tuple[float, int]],
         later: list[Bid],
         socs: dict[int, float],
@@ -968,7 +1004,6 @@ class Simulation:
         edge (a score or a measured SoC close to a step, where the vector arithmetic might
         round otherwise); so the winner and every UAV's decision are :meth:`_bids`'s.
         Returns how many immediate bids there are (``now`` holds the ones that may win)."""
-        pool = np.fromiter(uavs, dtype=np.intp, count=len(uavs))
         terms = self._terms_arr[pool]
         linear = ~np.isnan(terms[:, 0]) & ~self._reserves[pool]
         rest = pool[~linear]
