@@ -125,6 +125,56 @@ _RESERVATION = BidKind.RESERVATION.value
 _ScoreTerms = tuple[float, float, float, float, float, float, float, float, float, float, float]
 
 
+class _SparseRows:
+    """A (UAVs, orders) array of which only a few rows ever hold anything but ``fill``:
+    those rows alone (a window's end, which most policies never have)."""
+
+    __slots__ = ("fill", "n", "rows", "width")
+
+    def __init__(self, n: int, width: int, fill: float) -> None:
+        self.n = n
+        self.width = width
+        self.fill = fill
+        self.rows: dict[int, np.ndarray] = {}
+
+    def __contains__(self, i: int) -> bool:
+        return i in self.rows
+
+    def __bool__(self) -> bool:
+        return bool(self.rows)
+
+    def __getitem__(self, where: tuple[int, int]) -> float:
+        i, k = where
+        row = self.rows.get(i)
+        return self.fill if row is None else float(row[k])
+
+    def row(self, i: int) -> np.ndarray:
+        """UAV ``i``'s row (from now on held)."""
+        row = self.rows.get(i)
+        if row is None:
+            row = self.rows[i] = np.full(self.width, self.fill)
+        return row
+
+    def column(self, k: int) -> np.ndarray:
+        out = np.full(self.n, self.fill)
+        for i, row in self.rows.items():
+            out[i] = row[k]
+        return out
+
+    def set_column(self, k: int, values: np.ndarray) -> None:
+        for i in (values != self.fill).nonzero()[0].tolist():
+            self.row(i)
+        for i, row in self.rows.items():
+            row[k] = values[i]
+
+    def widen(self, width: int) -> None:
+        for i, row in self.rows.items():
+            wide = np.full(width, self.fill)
+            wide[: row.size] = row
+            self.rows[i] = wide
+        self.width = width
+
+
 @dataclass(slots=True)
 class SimResult:
     """Outcome of one trial."""
@@ -238,11 +288,9 @@ class Simulation:
         # every task (a threshold) is "uniform": its start is in ``_uniform`` while it
         # waits, and it has no ``_ea`` row.
         self._ta = np.full((n, self._n_orders), np.inf)
-        self._tb = np.full((n, self._n_orders), np.inf)
-        self._tb_used: set[int] = set()  # UAVs whose _tb row may hold values below +inf
+        self._tb = _SparseRows(n, self._n_orders, np.inf)  # (rows of the UAVs below +inf)
         self._ea = np.full((n, self._n_orders), np.inf)
-        self._eb = np.full((n, self._n_orders), -np.inf)
-        self._eb_used: set[int] = set()  # UAVs whose _eb row may hold finite values
+        self._eb = _SparseRows(n, self._n_orders, -np.inf)  # (those that may be finite)
         self._closers: set[int] = set()
         self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
         self._uniform: dict[int, float] = {}
@@ -449,11 +497,11 @@ class Simulation:
         # bids at any SoC above lo: every window stays open
         ta = self._time_reaching(i, lo)
         self._ta[i][ids] = ta
-        if i in self._tb_used:
-            self._tb[i][ids] = np.inf
+        if i in self._tb:
+            self._tb.row(i)[ids] = np.inf
         self._ea[i][ids] = ta
-        if i in self._eb_used:
-            self._eb[i][ids] = -np.inf
+        if i in self._eb:
+            self._eb.row(i)[ids] = -np.inf
         return ta
 
     def _closing_windows_for(
@@ -461,17 +509,16 @@ class Simulation:
     ) -> np.ndarray:
         ta, tb = self._soc_window_to_time(i, lo, hi)
         self._ta[i][ids] = ta
-        self._tb[i][ids] = tb
-        self._tb_used.add(i)
+        self._tb.row(i)[ids] = tb
         ea = np.where(tb == np.inf, ta, np.inf)
         self._ea[i][ids] = ea
         closes = np.isfinite(tb)
         now = closes & (ta == -np.inf)
         if now.any():
-            self._eb_used.add(i)
+            self._eb.row(i)
             self._closers.add(i)
-        if i in self._eb_used:
-            self._eb[i][ids] = np.where(now, tb, -np.inf)
+        if i in self._eb:
+            self._eb.row(i)[ids] = np.where(now, tb, -np.inf)
         later = (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0]
         if later.size:
             self._closing.setdefault(i, []).extend(
@@ -504,8 +551,8 @@ class Simulation:
                 lo = (math.ceil(lo / self._q - 1e-9) - 0.5) * self._q
             start = self._time_reaching_one(i, lo)
             self._ta[i].fill(start)
-            if i in self._tb_used:
-                self._tb[i].fill(np.inf)
+            if i in self._tb:
+                self._tb.row(i).fill(np.inf)
             self._win_end[i] = sys.maxsize
             return start
         end = min(self._n_orders, self._next_order + _CHUNK)
@@ -561,7 +608,7 @@ class Simulation:
             if i in self._closers:
                 n = self._n_q
                 qb = self._qb[:n]
-                np.maximum(qb, self._eb[i][self._qids[:n]], out=qb)
+                np.maximum(qb, self._eb.row(i)[self._qids[:n]], out=qb)
                 self._hit = None
             elif i in self._closing:
                 self._hit = None
@@ -588,7 +635,7 @@ class Simulation:
         qids = self._qids[:n]
         if closer:  # the window ends it had the latest of, from the others
             qb = self._qb[:n]
-            redo = self._eb[i][qids] == qb
+            redo = self._eb.row(i)[qids] == qb
             redo &= qb > -np.inf
             redo = redo.nonzero()[0]
             if redo.size:
@@ -647,8 +694,7 @@ class Simulation:
         the orders ``oids``."""
         if not self._closers:
             return np.full(oids.size, -np.inf)
-        closers = np.fromiter(self._closers, dtype=np.intp, count=len(self._closers))
-        return np.maximum.reduce(self._eb[closers[:, None], oids], axis=0)
+        return np.maximum.reduce([self._eb.row(i)[oids] for i in self._closers], axis=0)
 
     def _relist(self, oids: np.ndarray) -> np.ndarray:
         """Compute the lists of orders ``oids`` from the waiting UAVs' windows (``_ea``);
@@ -899,13 +945,13 @@ class Simulation:
             pool = self._wmask.copy()
             if self.skip_idle:
                 pool &= self._ta[:, task.order_id] <= t
-                if self._tb_used:
-                    pool &= self._tb[:, task.order_id] >= t
+                if self._tb:
+                    pool &= self._tb.column(task.order_id) >= t
             waiting = np.flatnonzero(pool)
         elif self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta = self._ta[:, task.order_id].tolist()
-            if self._tb_used:
-                tb = self._tb[:, task.order_id].tolist()
+            if self._tb:
+                tb = self._tb.column(task.order_id).tolist()
                 waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
             else:  # every window stays open
                 waiting = [i for i in waiting if ta[i] <= t]
@@ -1310,9 +1356,9 @@ class Simulation:
 
         self._scaled.clear()
         self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
-        self._tb = wider(self._tb, math.inf)
+        self._tb.widen(new)
         self._ea = wider(self._ea, math.inf)
-        self._eb = wider(self._eb, -math.inf)
+        self._eb.widen(new)
         self._offsets = np.arange(new + 1) * self._period
         self._kv = wider(self._kv, math.inf)
         self._ki = wider(self._ki, -1).astype(np.intp)
@@ -1457,15 +1503,12 @@ class Simulation:
             windows if windows is not None else self.order_windows(arrival_s, distance_m, mass_kg)
         )
         self._ta[:, k] = ta
-        self._tb[:, k] = tb
-        self._tb_used.update((tb < np.inf).nonzero()[0].tolist())
+        self._tb.set_column(k, tb)
         self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
         closes = np.isfinite(tb) & self._wmask
         now = closes & (ta == -np.inf)
-        self._eb[:, k] = np.where(now, tb, -np.inf)
-        for i in now.nonzero()[0].tolist():
-            self._eb_used.add(i)
-            self._closers.add(i)
+        self._eb.set_column(k, np.where(now, tb, -np.inf))
+        self._closers.update(now.nonzero()[0].tolist())
         for i in (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0].tolist():
             self._closing.setdefault(i, []).append((k, float(ta[i]), float(tb[i])))
         for i in self._wait:
