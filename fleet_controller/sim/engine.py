@@ -948,6 +948,8 @@ class Simulation:
                 if self._tb:
                     pool &= self._tb.column(task.order_id) >= t
             waiting = np.flatnonzero(pool)
+            if waiting.size < _SCREEN_FROM:  # (few inside their windows: one by one)
+                waiting = waiting.tolist()
         elif self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta = self._ta[:, task.order_id].tolist()
             if self._tb:
