@@ -23,7 +23,7 @@ import multiprocessing
 import queue
 import signal
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,6 +138,7 @@ async def open_region(
     *,
     fcs: Sequence[int] | None = None,
     clock: ScaledClock | None = None,
+    on_fc_start: Callable[[int, LiveRun], None] | None = None,
     **kwargs: Any,
 ) -> AsyncIterator[RegionRun]:
     """Start the FCs of ``config.sim.fcs`` (each an :func:`open_fleet`) and yield them.
@@ -146,6 +147,10 @@ async def open_region(
     :func:`run_region_live` with ``processes``). ``clock``: the region's clock (default a
     new :class:`ScaledClock`). ``kwargs`` go to each :func:`open_fleet`. On exit every FC
     stops and brings its vehicles home, the last started first.
+
+    ``on_fc_start(j, run)`` is called as soon as FC ``j`` runs (its bus subscribed, as
+    ``run_live``'s ``on_start``), before the next FC opens: a view or a recorder attached
+    there misses nothing of an FC that started before the others.
     """
     if config.sim.fcs is None:
         raise ConfigError("open_region needs sim.fcs (FC positions); one FC is open_fleet")
@@ -166,6 +171,8 @@ async def open_region(
             )
             region.runs.append(run)
             region.indices.append(j)
+            if on_fc_start is not None:
+                on_fc_start(j, run)
         yield region
 
 
