@@ -64,11 +64,12 @@ from fleet_controller.core.geo import destination
 from fleet_controller.experiments.run_report import (
     RunRecord,
 )
+from fleet_controller.ui.fcs import fc_home, region_counters, state_counts
 from fleet_controller.ui.tracks import TRACK_TOL_M as TRACK_TOL_M  # re-exported
 from fleet_controller.ui.tracks import Tracks
 
 if TYPE_CHECKING:
-    from fleet_controller.runtime.live import LiveRun
+    from fleet_controller.runtime.live import LiveConfig, LiveRun
 
 __all__ = [
     "FRAME_HZ",
@@ -168,7 +169,9 @@ class LiveSource:
     """Frames of a running ``fleet run``, read from memory.
 
     Create it before the run and :meth:`attach` the run from ``run_live(on_start=...)``;
-    until then the frames say the run is starting.
+    until then the frames say the run is starting. With several FCs
+    (``fleet run --fcs N``), :meth:`attach_fc` each FC's run as it opens instead: the
+    frames then show every FC and every UAV of every FC (:meth:`frame`).
     """
 
     kind = "live"
@@ -179,17 +182,40 @@ class LiveSource:
         self.tracks = Tracks()
         self.finished = False
         self._tasks: list[asyncio.Task[None]] = []
+        #: several FCs: each FC's run by FC index, and the region's configuration
+        self.fc_runs: dict[int, LiveRun] = {}
+        self.region: LiveConfig | None = None
 
     def attach(self, run: LiveRun) -> None:
         """Start following ``run`` (inside the event loop)."""
         self.run = run
         self._tasks = self.tracks.follow(run, "web_track")
 
+    def attach_fc(self, j: int, run: LiveRun, region: LiveConfig) -> None:
+        """Start following FC ``j`` of the region ``region`` (inside the event loop)."""
+        if self.run is not None:
+            raise ValueError("attach_fc: this view already follows one FC's run")
+        self.region = region
+        self.fc_runs[j] = run
+        self._tasks += self.tracks.follow(run, "web_track", fc=j)
+
     async def close(self) -> None:
         """Stop following the vehicles; the newest points become final."""
         await self.tracks.stop(self._tasks)
 
     def config(self) -> dict[str, Any]:
+        if self.region is not None:
+            sim = self.region.sim
+            return {
+                "kind": self.kind,
+                "title": self.title,
+                "uavs": sim.uavs * sim.n_fcs,
+                "horizon_s": self.region.horizon_s,
+                "speedup": self.region.speedup,
+                "strategy": sim.strategy,
+                "fcs": sim.n_fcs,
+                "uavs_per_fc": sim.uavs,
+            }
         run = self.run
         cfg = None if run is None else run.config
         return {
@@ -202,6 +228,8 @@ class LiveSource:
         }
 
     def frame(self) -> dict[str, Any]:
+        if self.region is not None:
+            return self._region_frame()
         run = self.run
         if run is None or run.fc is None or run.clock is None:
             return {"kind": self.kind, "starting": True, "finished": False, "uavs": []}
@@ -209,53 +237,8 @@ class LiveSource:
         fc = run.fc
         now = min(run.sim_time_s(), cfg.horizon_s)
         homes = [s.vehicle.home for s in run.agents]
-        uavs = [] if run.agents else _uavs_seen_by_fc(run)
-        for s in run.agents:
-            v = s.vehicle
-            p = v.position
-            st = v.status
-            uavs.append(
-                {
-                    "id": s.uav_id,
-                    "sysid": getattr(v, "sysid", None),
-                    "state": s.agent.state.value,
-                    "soc": _r(s.soc(), 1),
-                    "order": s.current_order,
-                    "lat": None if p is None else round(p.lat_deg, 7),
-                    "lon": None if p is None else round(p.lon_deg, 7),
-                    "alt": None if p is None else _r(p.relative_alt_m, 1),
-                    "mode": st.mode,
-                    "armed": st.armed,
-                    "link": st.connected,
-                    "reason": s.last_reason,
-                }
-            )
-        customers = []
-        home0 = homes[0] if homes else None
-        queue_ids = fc.fc.queue.ids()
-        in_queue = set(queue_ids[:MAX_CUSTOMERS])
-        for oid, rec in fc.fc.records.items():
-            if rec.status == "delivered" or home0 is None:
-                continue
-            if rec.status == "queued" and oid not in in_queue:
-                continue
-            home = (
-                homes[rec.uav_id] if rec.uav_id is not None and rec.uav_id < len(homes) else home0
-            )
-            o = rec.order
-            lat, lon = destination(home, o.bearing_deg, o.distance_m)
-            customers.append(
-                {
-                    "id": oid,
-                    "lat": round(lat, 7),
-                    "lon": round(lon, 7),
-                    "status": rec.status,
-                    "uav": rec.uav_id,
-                    "distance_m": round(o.distance_m, 1),
-                    "mass_kg": round(o.mass_kg, 3),
-                    "attempts": rec.attempts,
-                }
-            )
+        uavs = _uav_rows(run) if run.agents else _uavs_seen_by_fc(run)
+        customers = _customer_rows(run)
         fcs = sorted({(round(h[0], 7), round(h[1], 7)) for h in homes})
         return {
             "kind": self.kind,
@@ -267,9 +250,133 @@ class LiveSource:
             "fcs": [list(f) for f in fcs],
             "uavs": uavs,
             "customers": customers,
-            "queue": queue_ids[:QUEUE_SHOWN],
+            "queue": fc.fc.queue.ids()[:QUEUE_SHOWN],
             "counters": fleet_counters(run),
         }
+
+    def _region_frame(self) -> dict[str, Any]:
+        """Several FCs: the one-FC frame's fields over every FC, each UAV and customer
+        with its ``fc``, ``queue`` as ``[fc, order_id]`` (oldest first over every FC),
+        ``fcs`` in FC order and ``fc_stats``: each FC's position, fleet size, UAVs per
+        state and counters. ``counters`` are the FCs' summed."""
+        region = self.region
+        assert region is not None
+        runs = [
+            (j, r)
+            for j, r in sorted(self.fc_runs.items())
+            if r.fc is not None and r.clock is not None
+        ]
+        if not runs:
+            return {"kind": self.kind, "starting": True, "finished": False, "uavs": []}
+        horizon = region.horizon_s
+        # each FC has its own operation period: the view is as far as the last one
+        now = min(min(r.sim_time_s() for _, r in runs), horizon)
+        uavs: list[dict[str, Any]] = []
+        customers: list[dict[str, Any]] = []
+        queued: list[tuple[float, int, int]] = []
+        fcs: list[list[float] | None] = []
+        stats: list[dict[str, Any]] = []
+        for j, run in runs:
+            assert run.fc is not None
+            uavs += _uav_rows(run, fc=j)
+            customers += _customer_rows(run, fc=j)
+            records = run.fc.fc.records
+            ids = run.fc.fc.queue.ids()
+            queued += [(records[oid].order.arrival_s, j, oid) for oid in ids[:QUEUE_SHOWN]]
+            home = fc_home(run)
+            pos = None if home is None else [round(home[0], 7), round(home[1], 7)]
+            fcs.append(pos)
+            counters = fleet_counters(run)
+            stats.append(
+                {
+                    "fc": j,
+                    "lat": None if pos is None else pos[0],
+                    "lon": None if pos is None else pos[1],
+                    "uavs": len(run.agents),
+                    "t_s": round(min(run.sim_time_s(), horizon), 1),
+                    "states": state_counts(run),
+                    "counters": counters,
+                }
+            )
+        queued.sort()
+        return {
+            "kind": self.kind,
+            "t_s": round(now, 1),
+            "horizon_s": horizon,
+            "speedup": region.speedup,
+            "eta_s": round(max(horizon - now, 0.0) / region.speedup, 1),
+            "finished": self.finished,
+            "fcs": [f for f in fcs if f is not None],
+            "fc_stats": stats,
+            "uavs": uavs,
+            "customers": customers,
+            "queue": [[j, oid] for _, j, oid in queued[:QUEUE_SHOWN]],
+            "counters": region_counters(s["counters"] for s in stats),
+        }
+
+
+def _uav_rows(run: LiveRun, *, fc: int | None = None) -> list[dict[str, Any]]:
+    """Each agent's UAV as a frame shows it (with ``fc`` first when one of several)."""
+    rows = []
+    for s in run.agents:
+        v = s.vehicle
+        p = v.position
+        st = v.status
+        row: dict[str, Any] = {} if fc is None else {"fc": fc}
+        row.update(
+            {
+                "id": s.uav_id,
+                "sysid": getattr(v, "sysid", None),
+                "state": s.agent.state.value,
+                "soc": _r(s.soc(), 1),
+                "order": s.current_order,
+                "lat": None if p is None else round(p.lat_deg, 7),
+                "lon": None if p is None else round(p.lon_deg, 7),
+                "alt": None if p is None else _r(p.relative_alt_m, 1),
+                "mode": st.mode,
+                "armed": st.armed,
+                "link": st.connected,
+                "reason": s.last_reason,
+            }
+        )
+        rows.append(row)
+    return rows
+
+
+def _customer_rows(run: LiveRun, *, fc: int | None = None) -> list[dict[str, Any]]:
+    """The customers of ``run``'s orders that are not delivered (at most
+    :data:`MAX_CUSTOMERS` queued ones), placed around the home of the UAV that flies
+    each (with ``fc`` first when one of several)."""
+    assert run.fc is not None
+    homes = [s.vehicle.home for s in run.agents]
+    if not homes:
+        return []
+    home0 = homes[0]
+    in_queue = set(run.fc.fc.queue.ids()[:MAX_CUSTOMERS])
+    customers = []
+    for oid, rec in run.fc.fc.records.items():
+        if rec.status == "delivered":
+            continue
+        if rec.status == "queued" and oid not in in_queue:
+            continue
+        home = homes[rec.uav_id] if rec.uav_id is not None and rec.uav_id < len(homes) else home0
+        o = rec.order
+        lat, lon = destination(home, o.bearing_deg, o.distance_m)
+        row: dict[str, Any] = {} if fc is None else {"fc": fc}
+        row.update(
+            {
+                "id": oid,
+                "lat": round(lat, 7),
+                "lon": round(lon, 7),
+                "status": rec.status,
+                "uav": rec.uav_id,
+                "distance_m": round(o.distance_m, 1),
+                "mass_kg": round(o.mass_kg, 3),
+                "attempts": rec.attempts,
+            }
+        )
+        customers.append(row)
+    return customers
 
 
 def _uavs_seen_by_fc(run: LiveRun) -> list[dict[str, Any]]:

@@ -148,6 +148,16 @@
   }
 
   const hue = (id) => (id * 137.508) % 360;
+  // A UAV is its id with one FC, "fc:id" with several (ids repeat from FC to FC); an
+  // order likewise. Track keys from the server are the same strings.
+  const ukey = (u) => (u.fc == null ? String(u.id) : `${u.fc}:${u.id}`);
+  const okey = (fc, id) => (fc == null ? String(id) : `${fc}:${id}`);
+  const label = (u) => (u.fc == null ? String(u.id) : `${u.fc}:${u.id}`);
+  const trackHue = (key) => {
+    const [a, b] = key.split(":").map(Number);
+    return hue(b == null || Number.isNaN(b) ? a : a * 7 + b * 29);
+  };
+  view.ukey = ukey;
 
   view.draw = () => draw();
   function draw() {
@@ -164,14 +174,14 @@
     const fcs = f.fcs || [];
     const origin = fcs[0] || points()[0];
     if (!drawTiles(w, h)) drawGrid(w, h, origin);
-    const uavs = new Map((f.uavs || []).map((u) => [String(u.id), u]));
+    const uavs = new Map((f.uavs || []).map((u) => [ukey(u), u]));
     // flight paths
     ctx.lineWidth = 1.6;
     for (const [id, pts] of Object.entries(view.tracks)) {
       const u = uavs.get(id);
       const all = u && u.lat != null ? pts.concat([[u.lat, u.lon]]) : pts;
       if (all.length < 2) continue;
-      ctx.strokeStyle = `hsla(${hue(Number(id))}, 70%, 40%, 0.55)`;
+      ctx.strokeStyle = `hsla(${trackHue(id)}, 70%, 40%, 0.55)`;
       ctx.beginPath();
       all.forEach(([lat, lon], i) => {
         const [x, y] = project(lat, lon);
@@ -182,7 +192,7 @@
     // customers, with a dashed line from the UAV flying to them
     for (const c of f.customers || []) {
       const [x, y] = project(c.lat, c.lon);
-      const u = c.uav != null ? uavs.get(String(c.uav)) : null;
+      const u = c.uav != null ? uavs.get(okey(c.fc, c.uav)) : null;
       if (u && u.lat != null && u.state === "deliver") {
         const [ux, uy] = project(u.lat, u.lon);
         ctx.setLineDash([4, 4]); ctx.strokeStyle = "rgba(0,0,0,0.35)"; ctx.lineWidth = 1;
@@ -193,31 +203,52 @@
       ctx.strokeStyle = "#555"; ctx.lineWidth = 1.5;
       ctx.fillRect(x - 3.5, y - 3.5, 7, 7); ctx.strokeRect(x - 3.5, y - 3.5, 7, 7);
     }
-    // fulfilment centres
-    for (const [lat, lon] of fcs) {
+    // fulfilment centres (several: each named, with its queue and UAVs in the air)
+    const stats = f.fc_stats || null;
+    const fcPoints = stats
+      ? stats.filter((s) => s.lat != null).map((s) => [s.lat, s.lon, s])
+      : fcs.map(([lat, lon]) => [lat, lon, null]);
+    for (const [lat, lon, s] of fcPoints) {
       const [x, y] = project(lat, lon);
       ctx.fillStyle = "#263238";
       ctx.beginPath(); ctx.moveTo(x, y - 12); ctx.lineTo(x + 11, y + 7); ctx.lineTo(x - 11, y + 7);
       ctx.closePath(); ctx.fill();
       ctx.fillStyle = "#fff"; ctx.font = "bold 8px system-ui, sans-serif";
-      ctx.textAlign = "center"; ctx.fillText("FC", x, y + 5); ctx.textAlign = "left";
+      ctx.textAlign = "center"; ctx.fillText(s ? String(s.fc) : "FC", x, y + 5); ctx.textAlign = "left";
+      if (s) {
+        const c = s.counters || {};
+        const txt = `FC ${s.fc}: queue ${c.queued ?? "–"}, in air ${c.in_air ?? "–"}, ` +
+          `delivered ${c.delivered ?? "–"}`;
+        ctx.font = "bold 10px system-ui, sans-serif";
+        const wd = ctx.measureText(txt).width;
+        ctx.fillStyle = "rgba(255,255,255,0.85)"; ctx.fillRect(x + 13, y - 22, wd + 6, 14);
+        ctx.fillStyle = "#263238"; ctx.fillText(txt, x + 16, y - 11);
+      }
     }
-    // UAVs (those at the FC fan out around it so that each stays visible)
+    // UAVs (those at their FC fan out around it so that each stays visible)
     const atHome = [...uavs.values()].filter((u) => u.lat != null && !u.armed && (u.alt || 0) < 1);
-    const fan = new Map(atHome.map((u, i) => [u.id, i]));
+    const fan = new Map(), parked = new Map();
+    for (const u of atHome) {
+      const g = String(u.fc);
+      parked.set(g, (parked.get(g) || 0) + 1);
+      fan.set(ukey(u), parked.get(g) - 1);
+    }
     for (const u of uavs.values()) {
       if (u.lat == null) continue;
       let [x, y] = project(u.lat, u.lon);
-      if (fan.has(u.id) && atHome.length > 1) {
-        const a = (2 * Math.PI * fan.get(u.id)) / atHome.length;
-        const r = 18 + 2 * atHome.length;
+      const n = parked.get(String(u.fc)) || 0;
+      if (fan.has(ukey(u)) && n > 1) {
+        const a = (2 * Math.PI * fan.get(ukey(u))) / n;
+        const r = 18 + 2 * n;
         x += r * Math.cos(a); y += r * Math.sin(a);
       }
       ctx.fillStyle = COLOURS[u.state] || "#888";
       ctx.strokeStyle = u.link === false ? "#d62828" : "#fff"; ctx.lineWidth = 2;
       ctx.beginPath(); ctx.arc(x, y, 8, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
-      ctx.fillStyle = "#fff"; ctx.font = "bold 9px system-ui, sans-serif"; ctx.textAlign = "center";
-      ctx.fillText(String(u.id), x, y + 3); ctx.textAlign = "left";
+      const text = label(u);
+      ctx.fillStyle = "#fff"; ctx.textAlign = "center";
+      ctx.font = `bold ${u.fc != null && text.length > 2 ? 7 : 9}px system-ui, sans-serif`;
+      ctx.fillText(text, x, y + 3); ctx.textAlign = "left";
       if (u.soc != null) {
         ctx.fillStyle = "#ccc"; ctx.fillRect(x - 9, y + 10, 18, 3);
         ctx.fillStyle = u.soc > 60 ? "#2e9e44" : u.soc > 30 ? "#e0b000" : "#d62828";
@@ -246,18 +277,21 @@
                      "withdrawn", "rejected"]) {
       $(`c-${k}`).textContent = c[k] == null ? "–" : c[k];
     }
+    fcPanel(f);
     const body = $("uavs").tBodies[0];
     for (const u of f.uavs || []) {
-      let tr = body.querySelector(`tr[data-uav="${u.id}"]`);
+      const key = ukey(u);
+      let tr = body.querySelector(`tr[data-uav="${key}"]`);
       if (!tr) {
         tr = document.createElement("tr");
-        tr.dataset.uav = u.id;
+        tr.dataset.uav = key;
         tr.innerHTML = "<td></td><td></td><td class=num><span class=bar><i></i></span>" +
           "<span></span></td><td class=num></td><td></td>";
         body.appendChild(tr);
       }
       const td = tr.cells;
-      td[0].textContent = u.sysid != null && u.sysid !== u.id + 1 ? `${u.id} (sys ${u.sysid})` : u.id;
+      const name = u.fc == null ? u.id : `FC ${u.fc} · ${u.id}`;
+      td[0].textContent = u.sysid != null && u.sysid !== u.id + 1 ? `${name} (sys ${u.sysid})` : name;
       td[1].textContent = u.state;
       td[1].className = "";
       const bar = td[2].querySelector("i");
@@ -270,13 +304,16 @@
       tr.title = u.reason || "";
     }
     const q = f.queue || [];
-    const info = new Map((f.customers || []).map((x) => [x.id, x]));
+    const info = new Map((f.customers || []).map((x) => [okey(x.fc, x.id), x]));
     $("queue-n").textContent = c.queued != null ? `(${c.queued})` : "";
     $("queue").innerHTML = "";
-    for (const id of q) {
+    for (const entry of q) {
       const li = document.createElement("li");
-      const x = info.get(id);
-      li.textContent = x ? `#${id}  ${(x.distance_m / 1000).toFixed(2)} km  ${x.mass_kg.toFixed(2)} kg` : `#${id}`;
+      // several FCs: [fc, order id]
+      const [fc, id] = Array.isArray(entry) ? entry : [null, entry];
+      const x = info.get(okey(fc, id));
+      const name = fc == null ? `#${id}` : `FC ${fc} #${id}`;
+      li.textContent = x ? `${name}  ${(x.distance_m / 1000).toFixed(2)} km  ${x.mass_kg.toFixed(2)} kg` : name;
       $("queue").appendChild(li);
     }
     const st = $("status");
@@ -289,6 +326,35 @@
       if (f.horizon_s) txt += ` / ${(f.horizon_s / 3600).toFixed(f.horizon_s < 36000 ? 2 : 0)} h`;
       if (f.eta_s != null && !f.finished) txt += ` · ETA ${dur(f.eta_s)}`;
       $("clock").textContent = txt;
+    }
+  }
+
+  // several FCs: one row per FC and one for all of them
+  const FC_KEYS = ["orders", "delivered", "aborted", "lost", "pending", "in_air", "queued"];
+  function fcPanel(f) {
+    const stats = f.fc_stats;
+    $("fc-section").hidden = !stats;
+    if (!stats) return;
+    const body = $("fcs").tBodies[0];
+    const rows = stats.map((s) => [String(s.fc), `FC ${s.fc}`, s.uavs, s.counters || {}, s.states || {}]);
+    const all = f.counters || {};
+    rows.push(["all", "all", stats.reduce((n, s) => n + (s.uavs || 0), 0), all, null]);
+    for (const [key, name, n, c, states] of rows) {
+      let tr = body.querySelector(`tr[data-fc="${key}"]`);
+      if (!tr) {
+        tr = document.createElement("tr");
+        tr.dataset.fc = key;
+        tr.innerHTML = "<td></td>" + "<td class=num></td>".repeat(FC_KEYS.length + 1);
+        body.appendChild(tr);
+      }
+      if (key === "all") body.appendChild(tr); // last
+      const td = tr.cells;
+      td[0].textContent = name;
+      td[1].textContent = n;
+      FC_KEYS.forEach((k, i) => { td[i + 2].textContent = c[k] == null ? "–" : c[k]; });
+      tr.title = states
+        ? Object.entries(states).filter(([, v]) => v).map(([k, v]) => `${v} ${k}`).join(", ")
+        : "";
     }
   }
 
