@@ -3,7 +3,10 @@
 :func:`render` is a pure function of a :class:`~fleet_controller.runtime.live.LiveRun`: a header
 (sim time, hours done, configured and measured speedup, the FC's counters) over one row
 per UAV (state, SoC bar, order, bid, link, last reason). :func:`live_dashboard` redraws it
-a few times a wall second until it is cancelled.
+a few times a wall second until it is cancelled. With several FCs (a
+:class:`~fleet_controller.runtime.region.RegionRun`, ``fleet run --fcs N``) the header
+holds the totals, a table has one row per FC (where it is, its UAVs per state, its
+counters) and the UAV table names each UAV's FC.
 
 The dashboard only reads the run; nothing it does may stop the run. A frame that fails to
 render is logged and replaced by a one-line notice, and a console that cannot be written
@@ -24,7 +27,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console, Group, RenderableType
 from rich.live import Live
@@ -33,6 +36,7 @@ from rich.text import Text
 
 from fleet_controller.core.agent import UavState
 from fleet_controller.core.vehicle import LandedState
+from fleet_controller.ui.fcs import fc_home, region_counters, state_counts
 
 if TYPE_CHECKING:
     from fleet_controller.runtime import AgentService
@@ -65,17 +69,17 @@ class SpeedMeter:
 
     def __init__(self, window_s: float = 5.0) -> None:
         self.window_s = window_s
-        self._samples: dict[int, deque[tuple[float, float]]] = {}
+        self._samples: dict[Any, deque[tuple[float, float]]] = {}
 
     def sample(self, run: LiveRun, wall_s: float | None = None) -> float | None:
         """Record the vehicles' sim times now; the rate over the window (None until known)."""
         wall = time.monotonic() if wall_s is None else wall_s
         rates = []
-        for s in run.agents:
+        for key, s in _services(run):
             b = s.vehicle.battery
             if b is None or not math.isfinite(b.time_s):
                 continue
-            q = self._samples.setdefault(s.uav_id, deque())
+            q = self._samples.setdefault(key, deque())
             if q and b.time_s < q[-1][1]:
                 q.clear()  # the vehicle restarted (its clock went back)
             q.append((wall, b.time_s))
@@ -85,6 +89,27 @@ class SpeedMeter:
             if w1 - w0 >= 0.5:
                 rates.append((t1 - t0) / (w1 - w0))
         return statistics.median(rates) if rates else None
+
+
+def _fc_runs(run: Any) -> list[tuple[int, LiveRun]] | None:
+    """A region's FCs as ``(fc, run)``; None for one FC's run."""
+    runs = getattr(run, "runs", None)
+    if runs is None:
+        return None
+    return list(zip(run.indices, runs, strict=True))
+
+
+def _services(run: Any) -> Iterator[tuple[Any, AgentService]]:
+    """Every agent of ``run`` (of every FC of a region) with its key: ``uav_id``, or
+    ``(fc, uav_id)``."""
+    fcs = _fc_runs(run)
+    if fcs is None:
+        for s in run.agents:
+            yield s.uav_id, s
+        return
+    for j, r in fcs:
+        for s in r.agents:
+            yield (j, s.uav_id), s
 
 
 def _hmm(t_s: float) -> str:
@@ -203,18 +228,19 @@ def _header(run: LiveRun, measured_speedup: float | None) -> Table:
 
 
 def _uav_table(run: LiveRun) -> Table:
+    fcs = _fc_runs(run)
     table = Table(expand=True, show_edge=False, pad_edge=False)
-    table.add_column("UAV", no_wrap=True)
+    table.add_column("UAV", no_wrap=True, min_width=None if fcs is None else 10)
     table.add_column("state", no_wrap=True)
     table.add_column("SoC", no_wrap=True, width=SOC_BAR_WIDTH + 8)
     table.add_column("order", justify="right", no_wrap=True)
     table.add_column("bid", no_wrap=True)
     table.add_column("link", no_wrap=True)
     table.add_column("last reason", overflow="ellipsis", no_wrap=True, ratio=1)
-    for s in run.agents:
+    for key, s in _services(run):
         state = s.agent.state
         table.add_row(
-            f"uav-{s.uav_id:02d}",
+            f"uav-{s.uav_id:02d}" if fcs is None else f"fc{key[0]} uav-{s.uav_id:02d}",
             Text(state.value, style=_STATE_STYLE.get(state, "")),
             soc_bar(s.soc()),
             "-" if s.current_order is None else f"#{s.current_order}",
@@ -225,8 +251,104 @@ def _uav_table(run: LiveRun) -> Table:
     return table
 
 
+def _region_header(fcs: list[tuple[int, LiveRun]], measured_speedup: float | None) -> Table:
+    cfg = fcs[0][1].config
+    now = min(r.sim_time_s() for _, r in fcs)
+    c = region_counters(fleet_counters(r) for _, r in fcs)
+    measured = "-" if measured_speedup is None else f"{measured_speedup:.0f}x"
+    uavs = sum(len(r.agents) for _, r in fcs)
+    head = Table.grid(padding=(0, 3))
+    for _ in range(4):
+        head.add_column()
+    head.add_row(
+        Text.assemble(("sim ", "dim"), (_hmm(now), "bold")),
+        Text.assemble(("hours ", "dim"), f"{now / 3600:.2f} / {cfg.hours:g}"),
+        Text.assemble(("speedup ", "dim"), f"{cfg.speedup:g}x set, {measured} measured"),
+        Text.assemble(("region ", "dim"), f"{len(fcs)} FCs, {uavs} UAVs, {cfg.sim.strategy}"),
+    )
+    head.add_row(
+        Text.assemble(("queue ", "dim"), (str(c["queued"]), "bold")),
+        Text.assemble(("orders ", "dim"), str(c["orders"])),
+        Text.assemble(("delivered ", "dim"), (str(c["delivered"]), "bold green")),
+        Text.assemble(
+            ("aborted ", "dim"),
+            (str(c["aborted"]), "yellow" if c["aborted"] else ""),
+            ("  lost ", "dim"),
+            (str(c["lost"]), "bold red" if c["lost"] else ""),
+            ("  withdrawn ", "dim"),
+            (str(c["withdrawn"]), "red" if c["withdrawn"] else ""),
+        ),
+    )
+    return head
+
+
+_FC_COLUMNS = (  # counter, column heading
+    ("orders", "orders"),
+    ("delivered", "deliv."),
+    ("aborted", "abort."),
+    ("lost", "lost"),
+    ("pending", "pend."),
+    ("in_air", "in air"),
+    ("queued", "queued"),
+)
+
+
+def _fc_table(fcs: list[tuple[int, LiveRun]]) -> Table:
+    """One row per FC and one for all: its UAVs per state and its counters; where each
+    FC is under the table."""
+    where = []
+    for j, r in fcs:
+        home = fc_home(r)
+        where.append(f"fc{j} at " + ("?" if home is None else f"{home[0]:.5f}, {home[1]:.5f}"))
+    table = Table(
+        expand=True,
+        show_edge=False,
+        pad_edge=False,
+        caption="; ".join(where),
+        caption_justify="left",
+        caption_style="dim",
+    )
+    table.add_column("FC", no_wrap=True)
+    table.add_column("UAVs", ratio=1)
+    for _, heading in _FC_COLUMNS:
+        table.add_column(heading, justify="right", no_wrap=True)
+    counters = []
+    for j, r in fcs:
+        c = fleet_counters(r)
+        counters.append(c)
+        states = state_counts(r)
+        summary = Text(f"{len(r.agents)}:")
+        for state in UavState:
+            n = states.get(state.value, 0)
+            if n:
+                summary.append(f" {n} {state.value}", style=_STATE_STYLE.get(state, ""))
+        table.add_row(f"fc{j}", summary, *(str(c[k]) for k, _ in _FC_COLUMNS))
+    total = region_counters(counters)
+    table.add_row(
+        Text("all", style="bold"),
+        Text(str(sum(len(r.agents) for _, r in fcs)), style="bold"),
+        *(Text(str(total[k]), style="bold") for k, _ in _FC_COLUMNS),
+    )
+    return table
+
+
 def render(run: LiveRun, *, measured_speedup: float | None = None) -> RenderableType:
-    """One frame of the dashboard for ``run`` as it is now (pure: only reads ``run``)."""
+    """One frame of the dashboard for ``run`` as it is now (pure: only reads ``run``).
+
+    ``run`` may be a region (several FCs): totals, a row per FC, every FC's UAVs."""
+    fcs = _fc_runs(run)
+    if fcs is not None:
+        started = [(j, r) for j, r in fcs if r.fc is not None and r.clock is not None]
+        if not started:
+            n = run.config.sim.n_fcs
+            return Text(f"fleet run: starting {n} FCs ...", style="dim")
+        return Group(
+            _region_header(started, measured_speedup),
+            Text(""),
+            _fc_table(started),
+            Text(""),
+            _uav_table(run),
+        )
     if run.fc is None or run.clock is None:
         return Text(f"fleet run: starting {run.config.sim.uavs} vehicles ...", style="dim")
     return Group(_header(run, measured_speedup), Text(""), _uav_table(run))
