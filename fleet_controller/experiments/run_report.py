@@ -21,6 +21,13 @@ One object per line, told apart by ``type``::
     {"type": "soc", "t_s": 44.0, "uav_id": 2, "soc_percent": 96.2}
     {"type": "summary", ...}   (the run's --json record, last)
 
+With several FCs (``fleet run --fcs N --record``) every line but the summary carries its
+``fc``; ``uav_id`` is the region's (FC ``j``'s UAV ``i`` is ``j * uavs + i``, as in the
+summary's ``uavs``), ``fc_uav_id`` the UAV's number at its FC, and ``order_id`` the FC's
+own. The meta line lists the FCs: ``"fcs": [{"fc": 0, "home": [...], "uavs": 3,
+"first_uav_id": 0, "wall_epoch_s": ...}, ...]`` (each FC has its own operation period,
+so its own ``wall_epoch_s``). ``fleet report`` labels each UAV's panel with its FC.
+
 Events are ``award``, ``takeoff``, ``delivered``, ``aborted``, ``landed``, ``returned``,
 ``released`` and ``lost``. SoC samples are thinned by :class:`Simplifier` (a sample is
 kept only where the curve bends by more than ``soc_tol_percent``), and every event
@@ -322,6 +329,7 @@ class RunRecord:
     orders: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
     soc: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
+    _fcs_of: dict[int, tuple[int, int]] | None = field(default=None, repr=False)
 
     @property
     def has_series(self) -> bool:
@@ -333,6 +341,19 @@ class RunRecord:
         n = self.meta.get("uavs") or (len(self.summary["uavs"]) if self.summary else 0)
         ids = set(range(int(n))) | set(self.soc) | {int(e["uav_id"]) for e in self.events}
         return sorted(ids)
+
+    def fc_of(self, uav_id: int) -> tuple[int, int] | None:
+        """``(fc, uav at that FC)`` of a UAV of a record with several FCs, else None."""
+        if self._fcs_of is None:
+            self._fcs_of = _fcs_of(self)
+        return self._fcs_of.get(uav_id)
+
+    def uav_label(self, uav_id: int, *, short: bool = False) -> str:
+        """``UAV 3``, or with several FCs ``FC 1 UAV 0`` (``1:0`` when ``short``)."""
+        at = self.fc_of(uav_id)
+        if at is None:
+            return str(uav_id) if short else f"UAV {uav_id}"
+        return f"{at[0]}:{at[1]}" if short else f"FC {at[0]} UAV {at[1]}"
 
     def soc_series(self, uav_id: int) -> list[tuple[float, float]]:
         """(t_s, SoC %) of one UAV: samples and events merged in time order."""
@@ -359,6 +380,26 @@ class RunRecord:
                 }
             )
         return out
+
+
+def _fcs_of(rec: RunRecord) -> dict[int, tuple[int, int]]:
+    """Each UAV's ``(fc, uav at that FC)``: from the meta line's ``fcs``, else from a
+    region summary's ``uavs`` (each with its ``fc``); empty with one FC."""
+    out: dict[int, tuple[int, int]] = {}
+    for f in rec.meta.get("fcs") or []:
+        first, n, j = int(f["first_uav_id"]), int(f["uavs"]), int(f["fc"])
+        out.update({first + i: (j, i) for i in range(n)})
+    summary = rec.summary or {}
+    uavs = summary.get("uavs")
+    if out or not isinstance(uavs, list) or not isinstance(summary.get("fcs"), list):
+        return out
+    firsts: dict[int, int] = {}
+    for u in uavs:
+        if isinstance(u, dict) and u.get("fc") is not None:
+            j, uid = int(u["fc"]), int(u["uav_id"])
+            first = firsts.setdefault(j, uid)
+            out[uid] = (j, uid - first)
+    return out
 
 
 def _first_object(path: Path) -> dict[str, Any] | None:
@@ -425,6 +466,8 @@ def load_run_record(path: str | Path) -> RunRecord:
                 if obj["event"] not in EVENTS:
                     raise ValueError(f"unknown event {obj['event']!r}")
                 obj["uav_id"] = int(obj["uav_id"])
+                if obj.get("fc") is not None:
+                    obj["fc"] = int(obj["fc"])
                 obj["t_s"] = float(obj["t_s"])
                 rec.events.append(obj)
             elif kind == "soc":
@@ -456,6 +499,12 @@ def _plot_soc(rec: RunRecord, out_dir: Path, formats: Iterable[str]) -> list[Pat
     import matplotlib.pyplot as plt
 
     ids = rec.uav_ids()
+    n_fcs = len({at[0] for i in ids if (at := rec.fc_of(i)) is not None})
+
+    def line(i: int) -> Any:  # several FCs: each FC's UAVs in a colour of its own
+        at = rec.fc_of(i)
+        return "0.3" if at is None else plt.get_cmap("tab10")(at[0] % 10)
+
     horizon = float(rec.meta.get("horizon_s") or 0.0)
     span = max([horizon] + [t for i in ids for t, _ in rec.soc_series(i)] + [1.0])
     scale, unit = (3600.0, "h") if span >= 3 * 3600 else (60.0, "min")
@@ -466,7 +515,7 @@ def _plot_soc(rec: RunRecord, out_dir: Path, formats: Iterable[str]) -> list[Pat
     for ax, i in zip(axes[:, 0], ids, strict=True):
         pts = rec.soc_series(i)
         if pts:
-            ax.plot([t / scale for t, _ in pts], [v for _, v in pts], lw=0.9, color="0.3")
+            ax.plot([t / scale for t, _ in pts], [v for _, v in pts], lw=0.9, color=line(i))
         for ev, (marker, colour, label) in _MARKS.items():
             xs = [
                 (e["t_s"] / scale, e["soc_percent"])
@@ -478,7 +527,7 @@ def _plot_soc(rec: RunRecord, out_dir: Path, formats: Iterable[str]) -> list[Pat
         ax.set_ylim(-3, 103)
         ax.set_yticks([0, 50, 100])
         h = soh[i] if i < len(soh) and soh[i] is not None else None
-        ax.set_ylabel(f"UAV {i}" + ("" if h is None else f"\nSoH {h:.2f}"), fontsize=8)
+        ax.set_ylabel(rec.uav_label(i) + ("" if h is None else f"\nSoH {h:.2f}"), fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(f"sim time ({unit})")
     handles = {}
@@ -488,7 +537,8 @@ def _plot_soc(rec: RunRecord, out_dir: Path, formats: Iterable[str]) -> list[Pat
     if handles:
         fig.legend(handles.values(), handles.keys(), loc="upper right", ncol=len(handles))
     src = rec.meta.get("source", "run")
-    fig.suptitle(f"SoC per UAV ({src}, {rec.path.name})", x=0.02, ha="left")
+    fcs = f", {n_fcs} FCs" if n_fcs > 1 else ""
+    fig.suptitle(f"SoC per UAV ({src}{fcs}, {rec.path.name})", x=0.02, ha="left")
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     out = []
     for fmt in formats:
@@ -512,7 +562,8 @@ def _plot_soh(rec: RunRecord, out_dir: Path, formats: Iterable[str]) -> list[Pat
     ax.scatter(x, [u["aborted"] for u in rows], color="tab:red", marker="X", label="aborts")
     for u in rows:
         ax.annotate(
-            str(u["uav_id"]), (float(u["soh"]), u["delivered"]), fontsize=7, xytext=(3, 2),
+            rec.uav_label(int(u["uav_id"]), short=True), (float(u["soh"]), u["delivered"]),
+            fontsize=7, xytext=(3, 2),
             textcoords="offset points",
         )  # fmt: skip
     ax.set_xlabel("hidden SoH (never seen by the agents)")

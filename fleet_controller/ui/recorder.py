@@ -2,6 +2,14 @@
 
 The record's format and readers are in :mod:`fleet_controller.experiments.run_report`;
 this module only observes a live run (as the dashboard does) and writes it.
+
+With several FCs (``fleet run --fcs N``) each FC's run is attached as it opens
+(:meth:`RunRecorder.attach_fc`) and every line of an FC carries its ``fc``. UAV ids in the
+record are the region's, as in its ``--json`` record (FC ``j``'s UAV ``i`` is
+``j * uavs + i``), with ``fc_uav_id`` the UAV's own number at its FC; order ids are each
+FC's own (``fc`` and ``order_id`` name an order). The ``meta`` line lists every FC
+(``fcs``: position, fleet, first UAV id, ``wall_epoch_s`` of its own operation period)
+and comes first: the lines of FCs that open before the last one wait until it is known.
 """
 
 from __future__ import annotations
@@ -17,9 +25,10 @@ from typing import IO, TYPE_CHECKING, Any
 
 from fleet_controller.core.scenario import fleet_soh
 from fleet_controller.experiments.run_report import FORMAT, Simplifier
+from fleet_controller.ui.fcs import fc_home, uav_base
 
 if TYPE_CHECKING:
-    from fleet_controller.runtime.live import LiveRun
+    from fleet_controller.runtime.live import LiveConfig, LiveRun
 
 __all__ = ["RunRecorder"]
 
@@ -56,21 +65,87 @@ class RunRecorder:
         self._run: LiveRun | None = None
         self._soc: dict[int, Simplifier] = {}
         self._state: dict[int, str] = {}
+        #: several FCs: a recorder per FC (writing here), the lines waiting for the meta
+        self._parts: dict[int, _FcPart] = {}
+        self._waiting: list[dict[str, Any]] | None = None
+        self._region: LiveConfig | None = None
 
     def write(self, obj: dict[str, Any]) -> None:
         """Write one line (no-op once closed)."""
         if self._f is None:
             return
+        if self._waiting is not None and obj.get("type") != "meta":
+            self._waiting.append(obj)
+            return
         self._f.write(json.dumps(obj, separators=(",", ":")) + "\n")
         self.lines += 1
 
+    def attach_fc(self, j: int, run: LiveRun, region: LiveConfig) -> None:
+        """Start recording FC ``j`` of the region ``region`` (inside the event loop, as
+        soon as it runs). The meta line is written once every FC is attached."""
+        if self._run is not None:
+            raise ValueError("attach_fc: this recorder already records one FC's run")
+        if j in self._parts:
+            raise ValueError(f"attach_fc: FC {j} is already recorded")
+        if self._region is None:
+            self._region = region
+            self._waiting = []
+        part = _FcPart(self, j, uav_base(j, region.sim.uavs))
+        self._parts[j] = part
+        part.follow(run)
+        if len(self._parts) == region.sim.n_fcs:
+            self._region_meta()
+
+    def _region_meta(self) -> None:
+        """The region's meta line (the FCs attached so far), then the lines that waited."""
+        region = self._region
+        if region is None or self._waiting is None:
+            return
+        fcs, homes, sysids, soh = [], [], [], []
+        epoch = None
+        for j, part in sorted(self._parts.items()):
+            run = part._run
+            assert run is not None and run.clock is not None
+            home = fc_home(run)
+            wall_epoch = time.time() - run.clock.now() / run.clock.speedup
+            epoch = wall_epoch if epoch is None else epoch
+            fcs.append(
+                {
+                    "fc": j,
+                    "home": None if home is None else list(home),
+                    "uavs": len(run.agents),
+                    "first_uav_id": part.uav_base,
+                    "wall_epoch_s": wall_epoch,
+                }
+            )
+            homes += [list(s.vehicle.home) for s in run.agents]
+            sysids += [getattr(s.vehicle, "sysid", None) for s in run.agents]
+            soh += [float(v) for v in fleet_soh(run.config.sim)]
+        waiting, self._waiting = self._waiting, None
+        self.write(
+            {
+                "type": "meta",
+                "format": FORMAT,
+                "source": "fleet run",
+                "uavs": len(homes),
+                "horizon_s": region.horizon_s,
+                "speedup": region.speedup,
+                "wall_epoch_s": epoch,
+                "home": fcs[0]["home"] if fcs else None,
+                "homes": homes,
+                "sysids": sysids,
+                "soh": soh,
+                "xi": region.sim.xi,
+                "strategy": region.sim.strategy,
+                "fcs": fcs,
+            }
+        )
+        for obj in waiting:
+            self.write(obj)
+
     def attach(self, run: LiveRun) -> None:
         """Start recording ``run`` (call inside the running event loop)."""
-        from fleet_controller.core.messages import Award, DeliveryReport, UavStatus
-
         assert run.bus is not None and run.clock is not None
-        self._run = run
-        sub = run.bus.subscribe(Award, DeliveryReport, UavStatus)
         cfg = run.config
         homes = [list(s.vehicle.home) for s in run.agents]
         speedup = run.clock.speedup
@@ -91,6 +166,15 @@ class RunRecorder:
                 "strategy": cfg.sim.strategy,
             }
         )
+        self.follow(run)
+
+    def follow(self, run: LiveRun) -> None:
+        """Record ``run``'s bus, batteries and orders (no meta line; inside the loop)."""
+        from fleet_controller.core.messages import Award, DeliveryReport, UavStatus
+
+        assert run.bus is not None and run.clock is not None
+        self._run = run
+        sub = run.bus.subscribe(Award, DeliveryReport, UavStatus)
         for s in run.agents:
             self._soc[s.uav_id] = Simplifier(self.soc_tol_percent)
             self._state[s.uav_id] = s.agent.state.value
@@ -203,8 +287,8 @@ class RunRecorder:
                     )
             await asyncio.sleep(self.order_poll_s)
 
-    async def close(self, metrics: dict[str, Any] | None = None) -> None:
-        """Stop recording; write the last SoC points and the summary line; close the file."""
+    async def stop(self) -> None:
+        """Stop recording; write the last SoC points."""
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -213,8 +297,48 @@ class RunRecorder:
         for uid, simp in self._soc.items():
             for pt, v in simp.flush():
                 self.write({"type": "soc", "t_s": _num(pt), "uav_id": uid, "soc_percent": _num(v)})
+
+    async def close(self, metrics: dict[str, Any] | None = None) -> None:
+        """Stop recording; write the last SoC points and the summary line; close the file."""
+        await self.stop()
+        for part in self._parts.values():
+            await part.stop()
+        self._region_meta()  # a region that stopped before every FC opened
         if metrics is not None:
             self.write({"type": "summary", **metrics})
         if self._f is not None:
             self._f.close()
             self._f = None
+
+
+class _FcPart(RunRecorder):
+    """FC ``fc``'s share of a region's :class:`RunRecorder`: its lines, with their
+    ``fc`` and the region's UAV ids, go to ``parent``."""
+
+    def __init__(self, parent: RunRecorder, fc: int, base: int) -> None:
+        self.path = parent.path
+        self._f = None
+        self.soc_tol_percent = parent.soc_tol_percent
+        self.order_poll_s = parent.order_poll_s
+        self.lines = 0
+        self._task = None
+        self._run = None
+        self._soc = {}
+        self._state = {}
+        self._parts = {}
+        self._waiting = None
+        self._region = None
+        self.parent = parent
+        self.fc = fc
+        self.uav_base = base
+
+    def write(self, obj: dict[str, Any]) -> None:
+        out = {"type": obj["type"], "fc": self.fc}
+        for k, v in obj.items():
+            if k == "uav_id":
+                out["uav_id"] = self.uav_base + int(v)
+                out["fc_uav_id"] = int(v)
+            elif k != "type":
+                out[k] = v
+        self.lines += 1
+        self.parent.write(out)
