@@ -9,6 +9,12 @@ and, when the run is over, writes one ``FeatureCollection``:
 - one ``Point`` per order, at its customer (``"kind": "customer"``, ``"order_id"``,
   ``"status"``, ``"uav_id"`` of the UAV that holds or delivered it, ``"mass_kg"``).
 
+With several FCs (``fleet run --fcs N``, each FC's run attached with
+:meth:`GeoJsonExport.attach_fc`), every feature also carries its ``"fc"``: one point per
+FC, the tracks of every FC's UAVs (``"uav_id"`` is the UAV's number at its FC: ids
+repeat from FC to FC, so ``fc`` and ``uav_id`` name a vehicle) and the customers of every
+FC's orders (``order_id`` is the FC's own).
+
 Coordinates are ``[longitude, latitude]`` in WGS 84, as RFC 7946 says.
 """
 
@@ -20,10 +26,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fleet_controller.core.geo import destination
+from fleet_controller.ui.fcs import fc_home
 from fleet_controller.ui.tracks import Tracks
 
 if TYPE_CHECKING:
-    from fleet_controller.runtime.live import LiveRun
+    from fleet_controller.runtime.live import LiveConfig, LiveRun
 
 __all__ = ["TRACK_TOL_M", "GeoJsonExport"]
 
@@ -45,6 +52,7 @@ class GeoJsonExport:
             raise ValueError(f"--geojson {str(path)!r}: cannot write: {exc.strerror}") from None
         self.tracks = Tracks(tol_m=TRACK_TOL_M, max_points=None)
         self.run: LiveRun | None = None
+        self.fc_runs: dict[int, LiveRun] = {}  #: several FCs: each FC's run
         self._tasks: list[asyncio.Task[None]] = []
 
     def attach(self, run: LiveRun) -> None:
@@ -52,8 +60,17 @@ class GeoJsonExport:
         self.run = run
         self._tasks = self.tracks.follow(run, "geojson")
 
+    def attach_fc(self, j: int, run: LiveRun, region: LiveConfig) -> None:
+        """Start following FC ``j`` of a region (inside its event loop)."""
+        if self.run is not None:
+            raise ValueError("attach_fc: this export already follows one FC's run")
+        self.fc_runs[j] = run
+        self._tasks += self.tracks.follow(run, "geojson", fc=j)
+
     def collection(self) -> dict[str, Any]:
         """The ``FeatureCollection`` of what was seen so far."""
+        if self.fc_runs:
+            return self._region_collection()
         features: list[dict[str, Any]] = []
         homes: dict[tuple[float, float], list[int]] = {}
         run = self.run
@@ -84,6 +101,47 @@ class GeoJsonExport:
                         lat,
                         lon,
                         kind="customer",
+                        order_id=oid,
+                        status=rec.status.value,
+                        uav_id=rec.uav_id,
+                        mass_kg=round(o.mass_kg, 3),
+                        distance_m=round(o.distance_m, 1),
+                    )
+                )
+        return {"type": "FeatureCollection", "features": features}
+
+    def _region_collection(self) -> dict[str, Any]:
+        features: list[dict[str, Any]] = []
+        runs = sorted(self.fc_runs.items())
+        for j, run in runs:
+            home = fc_home(run)
+            if home is not None:
+                uavs = [s.uav_id for s in run.agents]
+                features.append(_point(home[0], home[1], kind="fc", fc=j, uav_ids=uavs))
+        for key, points in sorted(self.tracks.points.items()):
+            if len(points) >= 2:
+                j, uid = key
+                coords = [[lon, lat] for lat, lon in points]
+                features.append(
+                    {
+                        "type": "Feature",
+                        "geometry": {"type": "LineString", "coordinates": coords},
+                        "properties": {"kind": "track", "fc": j, "uav_id": uid},
+                    }
+                )
+        for j, run in runs:
+            if run.fc is None or not run.agents:
+                continue
+            home = run.agents[0].vehicle.home
+            for oid, rec in sorted(run.fc.fc.records.items()):
+                o = rec.order
+                lat, lon = destination(home, o.bearing_deg, o.distance_m)
+                features.append(
+                    _point(
+                        lat,
+                        lon,
+                        kind="customer",
+                        fc=j,
                         order_id=oid,
                         status=rec.status.value,
                         uav_id=rec.uav_id,
