@@ -354,7 +354,7 @@ def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
     ("extra", "match"),
     [
         (["--routing", "auction"], "--routing auction runs in the fast simulator"),
-        (["--web", "127.0.0.1:0"], "--web shows one FC"),
+        (["--web", "127.0.0.1:0", "--processes", "2"], "--web with --processes 2"),
         (["--base-port", "FREE"], "--base-port takes one FC"),
     ],
 )

@@ -187,6 +187,8 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
 
         geojson = GeoJsonExport(args.geojson)
     title = f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}"
+    if cfg.sim.fcs is not None:
+        title = f"fleet run: {cfg.sim.n_fcs} FCs x {cfg.sim.uavs} UAVs, {cfg.sim.strategy}"
     async with web_view(args, "run", title) as source:
 
         def started(run: LiveRun) -> None:
@@ -197,6 +199,11 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
                 recorder.attach(run)
             if geojson is not None:
                 geojson.attach(run)
+
+        def started_fc(j: int, run: LiveRun) -> None:  # several FCs: each as it opens
+            for view in (source, recorder, geojson):
+                if view is not None:
+                    view.attach_fc(j, run, cfg)
 
         async def show() -> None:
             while "run" not in holder:
@@ -216,7 +223,7 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
         metrics: dict[str, Any] | None = None
         try:
             if cfg.sim.fcs is not None:
-                metrics = await _run_region(cfg, stop, holder, args.processes)
+                metrics = await _run_region(cfg, stop, holder, args.processes, started_fc)
             else:
                 metrics = await run_live(cfg, stop=stop, on_start=started)
             return metrics
@@ -233,7 +240,11 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
 
 
 async def _run_region(
-    cfg: LiveConfig, stop: asyncio.Event, holder: dict[str, Any], processes: int
+    cfg: LiveConfig,
+    stop: asyncio.Event,
+    holder: dict[str, Any],
+    processes: int,
+    on_fc_start: Any = None,
 ) -> dict[str, Any]:
     """Several FCs (``--fcs``): one fleet each, on one clock; the region's record."""
     from fleet_controller.runtime.region import open_region, region_metrics, run_region_live
@@ -245,7 +256,7 @@ async def _run_region(
             flush=True,
         )
         return await run_region_live(cfg, stop=stop, processes=processes)
-    async with open_region(cfg) as region:
+    async with open_region(cfg, on_fc_start=on_fc_start) as region:
         holder["run"] = region
         await region.wait(stop)
     return region_metrics(region)
@@ -262,8 +273,12 @@ def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
             )
         return
     for flag in ("web", "dashboard", "record", "geojson"):
-        if getattr(args, flag, None):
-            raise ConfigError(f"--{flag} shows one FC; it is not supported with --fcs yet")
+        given = getattr(args, flag, None) not in (None, False)  # a bare --web is ""
+        if given and args.processes > 1:
+            raise ConfigError(
+                f"--{flag} with --processes {args.processes}: the view follows the FCs in "
+                "its own process; use --processes 1 (the default) to see every FC"
+            )
     from fleet_controller.runtime.region import cell_live_configs
 
     cell_live_configs(cfg)  # refuses what one FC's options cannot give several
