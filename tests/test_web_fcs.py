@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import subprocess
 import sys
 import time
@@ -20,6 +21,7 @@ aiohttp = pytest.importorskip("aiohttp")
 from fleet_controller.core.config import SimConfig  # noqa: E402
 from fleet_controller.core.geo import ground_distance_m  # noqa: E402
 from fleet_controller.experiments.run_report import build_run_report, load_run_record  # noqa: E402
+from fleet_controller.ui.web import ReplaySource  # noqa: E402
 
 FLEET = [sys.executable, "-m", "fleet_controller.cli"]
 COUNTERS = ("orders", "delivered", "aborted", "lost", "pending")
@@ -124,6 +126,17 @@ async def test_every_view_of_a_region_shows_each_fc_and_each_uav_with_its_fc(tmp
     ]  # fmt: skip
     files, skipped = build_run_report(tmp_path / "r.jsonl", tmp_path / "rep", formats=["png"])
     assert sorted(f.name for f in files) == ["soc.png", "soh.png"] and not skipped
+
+    # its replay: every FC and UAV as the live view showed them, each FC's counters
+    end = ReplaySource(record=rec, speed=math.inf).frame()
+    assert end["finished"] and end["fcs"] == last["fcs"]
+    assert sorted((u["fc"], u["id"]) for u in end["uavs"]) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    for s, f in zip(end["fc_stats"], metrics["fcs"], strict=True):
+        assert {k: s["counters"][k] for k in FC_KEYS} == {k: f[k] for k in FC_KEYS}
+    assert {k: end["counters"][k] for k in COUNTERS} == {k: metrics[k] for k in COUNTERS}
+    assert all(isinstance(q, list) for q in end["queue"])
+    with pytest.raises(ValueError, match="records 2 FCs: replay it without a tlog"):
+        ReplaySource(record=rec, tlog=SimpleNamespace(first_s=0.0, last_s=1.0, home=None))
 
     # the GeoJSON: each FC, each UAV's track and each order's customer, with its FC
     feats = json.loads((tmp_path / "r.geojson").read_text())["features"]
@@ -296,3 +309,31 @@ def test_views_with_several_processes_are_refused_naming_both_flags() -> None:
         )
         assert out.returncode == 2, out.stderr
         assert f"{flag[0]} with --processes 2" in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize(
+    ("fcs", "match"),
+    [
+        ("x", "meta fcs must be a list"),
+        ([{"fc": 0, "first_uav_id": 0}], "FC 0's uavs must be a whole number"),
+        ([{"fc": -1, "first_uav_id": 0, "uavs": 2}], "fc must be a whole number"),
+        (
+            [{"fc": 0, "first_uav_id": 0, "uavs": 3}, {"fc": 1, "first_uav_id": 2, "uavs": 3}],
+            "the UAV ids of FCs 0 and 1 overlap",
+        ),
+        ([{"fc": 0, "first_uav_id": 0, "uavs": 1, "home": [91, 0]}], "home must be"),
+    ],
+)
+def test_a_bad_list_of_fcs_in_a_record_is_named(tmp_path, fcs, match) -> None:
+    path = tmp_path / "bad.jsonl"
+    path.write_text(json.dumps({"type": "meta", "format": 1, "uavs": 2, "fcs": fcs}) + "\n")
+    with pytest.raises(ValueError, match=f"line 1: .*{match}"):
+        load_run_record(path)
+    path.write_text(
+        json.dumps({"type": "meta", "format": 1, "uavs": 1})
+        + "\n"
+        + json.dumps({"type": "order", "fc": "two", "t_s": 0, "order_id": 0})
+        + "\n"
+    )
+    with pytest.raises(ValueError, match=r"line 2: fc must be a whole number.*'two'"):
+        load_run_record(path)

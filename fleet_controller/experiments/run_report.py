@@ -39,6 +39,7 @@ Nothing here imports matplotlib until a plot is drawn.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -382,6 +383,45 @@ class RunRecord:
         return out
 
 
+def _whole(v: Any, what: str, limit: int = 1_000_000) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= limit:
+        raise ValueError(f"{what} must be a whole number in [0, {limit}], got {v!r}")
+    return v
+
+
+def _meta_fcs(fcs: Any) -> list[dict[str, Any]]:
+    """The meta line's ``fcs`` (several FCs), checked: each FC's index, first UAV id,
+    fleet size and home; UAV ranges that do not overlap."""
+    if not isinstance(fcs, list) or not fcs or len(fcs) > 10_000:
+        raise ValueError(f"meta fcs must be a list of 1 to 10000 FCs, got {str(fcs)[:80]!r}")
+    out = []
+    spans: list[tuple[int, int, int]] = []
+    for f in fcs:
+        if not isinstance(f, dict):
+            raise ValueError(f"meta fcs: each FC must be an object, got {str(f)[:80]!r}")
+        j = _whole(f.get("fc"), "meta fcs: fc")
+        first = _whole(f.get("first_uav_id"), f"meta fcs: FC {j}'s first_uav_id")
+        n = _whole(f.get("uavs"), f"meta fcs: FC {j}'s uavs")
+        spans.append((first, first + n, j))
+        home = f.get("home")
+        if home is not None and not (
+            isinstance(home, list)
+            and len(home) >= 2
+            and all(isinstance(x, int | float) and math.isfinite(x) for x in home)
+            and -90 <= home[0] <= 90
+            and -180 <= home[1] <= 180
+        ):
+            raise ValueError(f"meta fcs: FC {j}'s home must be [lat, lon, ...], got {home!r}")
+        out.append({**f, "fc": j, "first_uav_id": first, "uavs": n, "home": home})
+    spans.sort()
+    for (_, end, a), (start, _, b) in itertools.pairwise(spans):
+        if start < end:
+            raise ValueError(f"meta fcs: the UAV ids of FCs {a} and {b} overlap")
+    if len({f["fc"] for f in out}) != len(out):
+        raise ValueError("meta fcs: an FC is listed twice")
+    return out
+
+
 def _fcs_of(rec: RunRecord) -> dict[int, tuple[int, int]]:
     """Each UAV's ``(fc, uav at that FC)``: from the meta line's ``fcs``, else from a
     region summary's ``uavs`` (each with its ``fc``); empty with one FC."""
@@ -457,17 +497,21 @@ def load_run_record(path: str | Path) -> RunRecord:
         kind = obj.get("type")
         try:
             if kind == "meta":
+                if obj.get("fcs") is not None:
+                    obj["fcs"] = _meta_fcs(obj["fcs"])
                 rec.meta = obj
             elif kind == "summary" or (kind is None and "delivered" in obj):
                 rec.summary = {k: v for k, v in obj.items() if k != "type"}
             elif kind == "order":
+                if obj.get("fc") is not None:
+                    obj["fc"] = _whole(obj["fc"], "fc")
                 rec.orders.append(obj)
             elif kind == "event":
                 if obj["event"] not in EVENTS:
                     raise ValueError(f"unknown event {obj['event']!r}")
                 obj["uav_id"] = int(obj["uav_id"])
                 if obj.get("fc") is not None:
-                    obj["fc"] = int(obj["fc"])
+                    obj["fc"] = _whole(obj["fc"], "fc")
                 obj["t_s"] = float(obj["t_s"])
                 rec.events.append(obj)
             elif kind == "soc":

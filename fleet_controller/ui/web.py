@@ -538,6 +538,11 @@ class ReplaySource:
     speed : float, default 10
         Playback speed relative to the recording (wall time of the tlog; sim time of a
         record without a tlog divided by its speedup); ``math.inf``: show the end at once.
+
+    A record of several FCs (``fleet run --fcs N --record``) plays as the live view of
+    several FCs shows them: every UAV and order with its ``fc``, each FC's counters in
+    ``fc_stats``, customers around their own FC. It plays without a tlog (each FC has
+    its own, and sysids repeat from FC to FC).
     """
 
     kind = "replay"
@@ -598,6 +603,22 @@ class ReplaySource:
         self._counts = dict.fromkeys(("orders", "delivered", "aborted", "lost"), 0)
         self._t0_wall: float | None = None
         self.finished = False
+        # several FCs: each FC's home and counters, and each UAV's (fc, uav at its FC)
+        self._fc_homes: dict[int, tuple[float, float]] = {}
+        self._fc_counts: dict[int, dict[str, int]] = {}
+        self._fc_of: dict[int, tuple[int, int]] = {}
+        for f in meta.get("fcs") or []:
+            j = int(f["fc"])
+            if f.get("home"):
+                self._fc_homes[j] = (float(f["home"][0]), float(f["home"][1]))
+            self._fc_counts[j] = dict.fromkeys(("orders", "delivered", "aborted", "lost"), 0)
+            first = int(f["first_uav_id"])
+            self._fc_of.update({first + i: (j, i) for i in range(int(f["uavs"]))})
+        if self._fc_counts and tlog is not None:
+            raise ValueError(
+                f"{str(record.path if record else '?')!r} records {len(self._fc_counts)} FCs: "
+                "replay it without a tlog (each FC has its own, NAME-fcJ.tlog)"
+            )
 
     def _last_event_s(self) -> float:
         rec = self.record
@@ -678,8 +699,9 @@ class ReplaySource:
         while self._ord_i < len(self._orders) and self._orders[self._ord_i]["t_s"] <= t_sim:
             o = self._orders[self._ord_i]
             self._ord_i += 1
-            self._counts["orders"] += 1
-            self._order_status[int(o["order_id"])] = {**o, "status": "queued", "uav": None}
+            self._count(o.get("fc"), "orders")
+            key = self._order_key(o.get("fc"), int(o["order_id"]))
+            self._order_status[key] = {**o, "status": "queued", "uav": None}
         while self._ev_i < len(self._events) and self._events[self._ev_i]["t_s"] <= t_sim:
             e = self._events[self._ev_i]
             self._ev_i += 1
@@ -687,6 +709,8 @@ class ReplaySource:
             st = self._uav_state.setdefault(uid, {"state": "wait", "order": None, "soc": None})
             if e.get("soc_percent") is not None:
                 st["soc"] = e["soc_percent"]
+            if oid is not None:
+                oid = self._order_key(e.get("fc"), int(oid))
             order = self._order_status.get(oid) if oid is not None else None
             if name == "award":
                 st["order"] = oid
@@ -696,7 +720,7 @@ class ReplaySource:
                 st["state"] = "deliver"
             elif name in ("delivered", "aborted"):
                 st["state"] = "return"
-                self._counts[name] += 1
+                self._count(e.get("fc"), name)
                 if order is not None and name == "delivered":
                     order["status"] = "delivered"
             elif name == "landed":
@@ -707,9 +731,75 @@ class ReplaySource:
                     st.update(state="wait", order=None)
             elif name == "lost":
                 st.update(state="lost", order=None)
-                self._counts["lost"] += 1
+                self._count(e.get("fc"), "lost")
                 if order is not None:
                     order.update(status="queued", uav=None)
+
+    def _order_key(self, fc: Any, order_id: int) -> Any:
+        """An order's key: its id, or with several FCs ``(fc, order_id)``."""
+        return (int(fc), order_id) if self._fc_counts and fc is not None else order_id
+
+    def _count(self, fc: Any, name: str) -> None:
+        self._counts[name] += 1
+        if fc is not None and int(fc) in self._fc_counts:
+            self._fc_counts[int(fc)][name] += 1
+
+    def _region_rows(
+        self, uavs: list[dict[str, Any]], customers: list[dict[str, Any]], done: bool
+    ) -> dict[str, Any]:
+        """Several FCs: UAVs as ``(fc, id)``, customers with their FC, ``fc_stats`` (at
+        the end each FC's counters are the record's own, as the totals are)."""
+        summary = self.record.summary if self.record is not None else None
+        final = {
+            int(f["fc"]): f
+            for f in ((summary or {}).get("fcs") or [])
+            if done and isinstance(f, dict) and isinstance(f.get("fc"), int)
+        }
+        for u in uavs:
+            at = self._fc_of.get(int(u["id"]))
+            if at is not None:
+                u["fc"], u["id"] = at
+        for c in customers:
+            at = self._fc_of.get(int(c["uav"])) if c.get("uav") is not None else None
+            if at is not None:
+                c["uav"] = at[1]
+        stats = []
+        for j, counts in sorted(self._fc_counts.items()):
+            mine = [u for u in uavs if u.get("fc") == j]
+            states: dict[str, int] = {}
+            for u in mine:
+                states[u["state"]] = states.get(u["state"], 0) + 1
+            home = self._fc_homes.get(j)
+            c: dict[str, int | None] = dict(counts)
+            c["pending"] = counts["orders"] - counts["delivered"]
+            for k in ("orders", "delivered", "aborted", "lost", "pending"):
+                if isinstance(final.get(j, {}).get(k), int):
+                    c[k] = final[j][k]
+            c["in_air"] = sum(1 for u in mine if u["state"] in ("deliver", "return", "flying"))
+            c["queued"] = sum(
+                1
+                for k, o in self._order_status.items()
+                if isinstance(k, tuple) and k[0] == j and o["status"] == "queued"
+            )
+            stats.append(
+                {
+                    "fc": j,
+                    "lat": None if home is None else round(home[0], 7),
+                    "lon": None if home is None else round(home[1], 7),
+                    "uavs": sum(1 for at in self._fc_of.values() if at[0] == j),
+                    "states": states,
+                    "counters": c,
+                }
+            )
+        return {
+            "fcs": [[s["lat"], s["lon"]] for s in stats if s["lat"] is not None],
+            "fc_stats": stats,
+            "uavs": sorted(uavs, key=lambda u: (u.get("fc", 0), u["id"])),
+            "customers": customers,
+            "queue": sorted(
+                list(k) for k, o in self._order_status.items() if o["status"] == "queued"
+            )[:QUEUE_SHOWN],
+        }
 
     def frame(self) -> dict[str, Any]:
         log_t = self.log_time()
@@ -738,10 +828,15 @@ class ReplaySource:
             for oid, o in self._order_status.items():
                 if o["status"] == "delivered" or len(customers) >= MAX_CUSTOMERS:
                     continue
-                lat, lon = destination(home, float(o["bearing_deg"]), float(o["distance_m"]))
+                fc = o.get("fc") if self._fc_counts else None
+                around = home
+                if fc is not None and int(fc) in self._fc_homes:
+                    around = (*self._fc_homes[int(fc)], 0.0)
+                lat, lon = destination(around, float(o["bearing_deg"]), float(o["distance_m"]))
                 customers.append(
                     {
-                        "id": oid,
+                        **({} if fc is None else {"fc": int(fc)}),
+                        "id": oid if fc is None else oid[1],
                         "lat": round(lat, 7),
                         "lon": round(lon, 7),
                         "status": o["status"],
@@ -751,6 +846,7 @@ class ReplaySource:
                     }
                 )
         counters = self._counters(uavs, done, have_events)
+        region = self._region_rows(uavs, customers, done) if self._fc_counts else {}
         return {
             "kind": self.kind,
             "t_s": round(t_sim, 1),
@@ -767,6 +863,7 @@ class ReplaySource:
                 :QUEUE_SHOWN
             ],
             "counters": counters,
+            **region,
         }
 
     def _counters(
