@@ -7,6 +7,8 @@ size, the frames and bytes the page received, and the wall time of each run.
 
     python3 benchmarks/bench_web.py --vehicles 25 --hours 2 --speedup 200 \
         --screenshot docs/web.png
+    python3 benchmarks/bench_web.py --fcs 2 --vehicles 5 --hours 1 --tau 3 \
+        --screenshot docs/web-fcs.png      # several FCs (--vehicles per FC)
 
 Needs Debian's chromium (/usr/bin/chromium) and playwright.
 """
@@ -109,6 +111,7 @@ def main() -> None:
     ap.add_argument("--speedup", type=float, default=200.0)
     ap.add_argument("--tau", type=float, default=4.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fcs", type=int, default=None, help="several FCs (--vehicles per FC)")
     ap.add_argument("--screenshot", type=Path)
     ap.add_argument("--at", type=float, default=0.6, help="screenshot at this part of the run")
     a = ap.parse_args()
@@ -116,6 +119,8 @@ def main() -> None:
         *FLEET, "run", "--vehicles", str(a.vehicles), "--hours", str(a.hours),
         "--speedup", str(a.speedup), "--tau", str(a.tau), "--seed", str(a.seed), "--json",
     ]  # fmt: skip
+    if a.fcs is not None:
+        argv += ["--fcs", str(a.fcs)]
     from fleet_controller.ui import web
 
     page = sum(p.stat().st_size for p in web.static_files())

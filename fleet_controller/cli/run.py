@@ -423,17 +423,26 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="Vehicle implementation: pymavlink codec (default) or MAVSDK 4.x (no signing)",
     )
     r.add_argument("--json", action="store_true", help="print one JSON object (as fleet sim)")
-    r.add_argument("--dashboard", action="store_true", help="live terminal view")
-    o = p.add_argument_group("seeing it (docs/web.md)")
+    r.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="live terminal view (with --fcs: a row per FC, the totals, every FC's UAVs)",
+    )
+    o = p.add_argument_group(
+        "seeing it (docs/web.md; with --fcs N every FC is shown, each UAV as FC and number, "
+        "in one process: not with --processes > 1)"
+    )
     add_web_arguments(o, "the fleet")
     o.add_argument(
         "--record",
         metavar="FILE.jsonl",
-        help="write every UAV's events and SoC over time (fleet report FILE.jsonl plots them)",
+        help="write every UAV's events and SoC over time (fleet report FILE.jsonl plots them; "
+        "with --fcs each line names its FC)",
     )
     p.add_argument(
         "--geojson",
         metavar="FILE.geojson",
-        help="write the flown tracks, the FC and every order's customer as GeoJSON at the end",
+        help="write the flown tracks, the FC and every order's customer as GeoJSON at the end "
+        "(with --fcs: of every FC, each feature with its fc)",
     )
     p.set_defaults(func=run)

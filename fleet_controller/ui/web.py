@@ -26,6 +26,16 @@ A frame is a plain JSON object (``GET /frame.json`` returns the current one)::
 Every field of a UAV but ``id`` and ``state`` may be ``null``: a source that only hears
 the bus (``UavStatus``: state, SoC) and has no position yet still gives a valid frame.
 
+With several FCs (``fleet run --fcs N``: :meth:`LiveSource.attach_fc`, or a region's
+record in :class:`ReplaySource`) UAV and order ids repeat from FC to FC: each UAV and
+customer has ``"fc"`` first (``id`` and ``uav`` are numbers at that FC), ``queue`` holds
+``[fc, order_id]`` pairs, track keys are ``"fc:uav"``, ``fcs`` lists the FCs in order,
+``counters`` are summed over them, and ``fc_stats`` gives each FC's own::
+
+    "fc_stats": [{"fc": 0, "lat": ..., "lon": ..., "uavs": 5, "t_s": 1790.2,
+                  "states": {"wait": 3, "prepare": 0, "deliver": 1, "return": 1, "lost": 0},
+                  "counters": {"orders": 7, "delivered": 6, ...}}, ...]
+
 Sources (anything with ``kind``, ``frame()``, ``tracks``, ``config()``):
 
 - :class:`LiveSource` reads a running :class:`~fleet_controller.runtime.live.LiveRun` in
