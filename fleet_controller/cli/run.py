@@ -10,6 +10,7 @@ import logging
 import signal
 import sys
 import time
+from collections.abc import Callable
 from typing import IO, Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
@@ -244,7 +245,7 @@ async def _run_region(
     stop: asyncio.Event,
     holder: dict[str, Any],
     processes: int,
-    on_fc_start: Any = None,
+    on_fc_start: Callable[[int, LiveRun], None] | None = None,
 ) -> dict[str, Any]:
     """Several FCs (``--fcs``): one fleet each, on one clock; the region's record."""
     from fleet_controller.runtime.region import open_region, region_metrics, run_region_live
