@@ -286,10 +286,12 @@ class LiveSource:
         queued: list[tuple[float, int, int]] = []
         fcs: list[list[float] | None] = []
         stats: list[dict[str, Any]] = []
+        # the queued customers drawn are shared out: a frame stays the size of one FC's
+        per_fc = max(MAX_CUSTOMERS // region.sim.n_fcs, 10)
         for j, run in runs:
             assert run.fc is not None
             uavs += _uav_rows(run, fc=j)
-            customers += _customer_rows(run, fc=j)
+            customers += _customer_rows(run, fc=j, max_queued=per_fc)
             records = run.fc.fc.records
             ids = run.fc.fc.queue.ids()
             queued += [(records[oid].order.arrival_s, j, oid) for oid in ids[:QUEUE_SHOWN]]
@@ -353,16 +355,18 @@ def _uav_rows(run: LiveRun, *, fc: int | None = None) -> list[dict[str, Any]]:
     return rows
 
 
-def _customer_rows(run: LiveRun, *, fc: int | None = None) -> list[dict[str, Any]]:
-    """The customers of ``run``'s orders that are not delivered (at most
-    :data:`MAX_CUSTOMERS` queued ones), placed around the home of the UAV that flies
-    each (with ``fc`` first when one of several)."""
+def _customer_rows(
+    run: LiveRun, *, fc: int | None = None, max_queued: int = MAX_CUSTOMERS
+) -> list[dict[str, Any]]:
+    """The customers of ``run``'s orders that are not delivered (at most ``max_queued``
+    queued ones), placed around the home of the UAV that flies each (with ``fc`` first
+    when one of several)."""
     assert run.fc is not None
     homes = [s.vehicle.home for s in run.agents]
     if not homes:
         return []
     home0 = homes[0]
-    in_queue = set(run.fc.fc.queue.ids()[:MAX_CUSTOMERS])
+    in_queue = set(run.fc.fc.queue.ids()[:max_queued])
     customers = []
     for oid, rec in run.fc.fc.records.items():
         if rec.status == "delivered":
