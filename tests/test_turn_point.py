@@ -6,7 +6,6 @@ runs: FC, agents, MAVLink, the embedded emulator."""
 from __future__ import annotations
 
 import asyncio
-import math
 from typing import Any
 
 import pytest
@@ -59,6 +58,7 @@ async def test_a_vehicle_left_alone_turns_at_its_turn_point(
         home = s.vehicle.home
         customer = s._target
         farthest = 0.0
+        samples: list[tuple[float, float]] = []  # (sim s, distance from home)
         async with asyncio.timeout(300):
             while True:
                 st = run.emulator.state(uav)
@@ -74,16 +74,22 @@ async def test_a_vehicle_left_alone_turns_at_its_turn_point(
                     )
                     print(list(v.history)[-12:], list(v.mode_log)[-6:])
                 assert not st.lost, st
-                farthest = max(
-                    farthest, ground_distance_m(home[0], home[1], st.lat_deg, st.lon_deg)
+                samples.append(
+                    (st.sim_time_s, ground_distance_m(home[0], home[1], st.lat_deg, st.lon_deg))
                 )
+                farthest = max(farthest, samples[-1][1])
                 if not st.armed and st.relative_alt_m < 0.01:
                     break
                 await asyncio.sleep(0.01)
         d_turn = ground_distance_m(home[0], home[1], *turn)
         d_customer = ground_distance_m(home[0], home[1], *customer)
         assert d_turn < d_customer
-        assert math.isclose(farthest, d_turn, abs_tol=5.0), (farthest, d_turn, d_customer)
+        # the samples are some sim seconds apart (more on a loaded machine): the farthest
+        # one is short of the vehicle's farthest point by what it flies in the gaps around it
+        k = max(range(len(samples)), key=lambda j: samples[j][1])
+        around = [samples[j][0] for j in (k - 1, k, k + 1) if 0 <= j < len(samples)]
+        short_m = 5.0 + sim.energy.speed_m_s * (max(around) - min(around))
+        assert d_turn - short_m <= farthest <= d_turn + 5.0, (farthest, d_turn, short_m)
         assert ground_distance_m(home[0], home[1], st.lat_deg, st.lon_deg) < 1.0
         frozen.clear()
         run.stopped_early = True
