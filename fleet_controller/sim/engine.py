@@ -349,6 +349,7 @@ class Simulation:
         # ask the agent. Read again whenever the UAV starts waiting (it learns in flight).
         self._terms: list[_ScoreTerms | None] = [None] * n
         self._terms_arr = np.full((n, 11), np.nan)  # the same in rows (NaN: None)
+        self._n_uavs = n
         self._started: float | None = None
         self._week_ends: list[float] = []
         self._wk = 0
@@ -537,9 +538,10 @@ class Simulation:
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
         terms = self._terms[i] = self._score_terms(i)
-        self._terms_arr[i] = np.nan if terms is None else terms
-        self._soc0_arr[i] = self._soc0[i]
-        self._t0_arr[i] = self._t0[i]
+        if self._n_uavs >= _SCREEN_FROM:  # what _screened_bids reads
+            self._terms_arr[i] = np.nan if terms is None else terms
+            self._soc0_arr[i] = self._soc0[i]
+            self._t0_arr[i] = self._t0[i]
         self._closing.pop(i, None)
         self._closers.discard(i)
         agent = self.agents[i]
@@ -790,7 +792,8 @@ class Simulation:
             if self._n_general
             else np.inf
         )
-        self._kc[oid] = -1  # its list is made when its earliest UAV leaves
+        if self._K:
+            self._kc[oid] = -1  # its list is made when its earliest UAV leaves
         if self._hit is None:
             return
         if self._closers or self._closing:
@@ -952,9 +955,9 @@ class Simulation:
                 waiting = waiting.tolist()
         elif self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta = self._ta[:, task.order_id].tolist()
-            if self._tb:
-                tb = self._tb.column(task.order_id).tolist()
-                waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
+            if self._tb:  # (the few rows of windows that close)
+                k, ends = task.order_id, self._tb.rows
+                waiting = [i for i in waiting if ta[i] <= t and (i not in ends or t <= ends[i][k])]
             else:  # every window stays open
                 waiting = [i for i in waiting if ta[i] <= t]
         # The immediate bids as (value, UAV) pairs, and the other bids (reservations) as
