@@ -27,7 +27,7 @@ import numpy as np
 import energy
 from fleet_controller.core.errors import InvalidTransition
 from fleet_controller.core.messages import Award, Bid, BidKind, TaskAnnouncement, UavState
-from fleet_controller.core.policy import BiddingPolicy
+from fleet_controller.core.policy import BiddingPolicy, soc_window_times
 
 __all__ = ["Attempt", "LinearTrend", "UavAgent", "UavState"]
 
@@ -132,6 +132,39 @@ class UavAgent:
                         soc_percent=soc_percent,
                     )
         return None
+
+    def start_window_s(
+        self, distance_m: float, mass_kg: float, soc_percent: float, now_s: float
+    ) -> tuple[float, float]:
+        """When this UAV, charging at the FC from ``soc_percent`` at ``now_s``, is inside
+        its policy's own bid window for a task ``(distance_m, mass_kg)``: ``(ta, tb)``
+        (:func:`~fleet_controller.core.policy.soc_window_times`; a UAV that would place a
+        reservation bid starts when it would bid to go). The charge curve is
+        :attr:`charger`'s."""
+        lo, hi = self.policy.soc_window(np.array([float(distance_m)]), np.array([float(mass_kg)]))
+        ta, tb = soc_window_times(
+            lo, hi, float(soc_percent), float(now_s), self.charger.charge_time_constant_s
+        )
+        return float(ta[0]), float(tb[0])
+
+    def earliest_start_s(
+        self,
+        distance_m: float,
+        mass_kg: float,
+        soc_percent: float,
+        now_s: float,
+        *,
+        after_s: float | None = None,
+    ) -> float:
+        """The earliest time, not before ``after_s`` (default ``now_s``), at which this
+        waiting UAV would bid to go for the task (its answer to an FC's quote for an order
+        that is not in its queue yet); ``inf`` if charging never brings it there, or it is
+        not waiting."""
+        if self.state is not UavState.WAIT or not math.isfinite(soc_percent):
+            return math.inf
+        ta, tb = self.start_window_s(distance_m, mass_kg, soc_percent, now_s)
+        start = max(ta, now_s if after_s is None else after_s)
+        return start if start <= tb else math.inf
 
     def _required_soc(self, task: TaskAnnouncement) -> float | None:
         required = getattr(self.policy, "required_soc", None)

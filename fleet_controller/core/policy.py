@@ -25,11 +25,13 @@ from fleet_controller.core.errors import ConfigError
 __all__ = [
     "PAPER_MEAN",
     "PAPER_SCALE",
+    "SOC_WINDOW_EPS",
     "BidDecision",
     "BiddingPolicy",
     "LinearSvmPolicy",
     "OraclePolicy",
     "ThresholdPolicy",
+    "soc_window_times",
 ]
 
 #: Standardisation of ``[distance_m, mass_kg, soc_percent]`` given in Sec. 5.
@@ -37,6 +39,42 @@ PAPER_MEAN: tuple[float, float, float] = (3500.0, 2.75, 50.0)
 PAPER_SCALE: tuple[float, float, float] = (1443.38, 1.298, 28.87)
 
 InitialFit = Literal["paper", "authors", "none"]
+
+#: How far (in % SoC) a bid window is widened before it is mapped to time by
+#: :func:`soc_window_times`: rounding can then only make a start early, never late.
+SOC_WINDOW_EPS: float = 1e-9
+
+
+def soc_window_times(
+    lo: ArrayLike,
+    hi: ArrayLike,
+    soc_percent: ArrayLike,
+    t_s: ArrayLike,
+    tau_s: float,
+    *,
+    eps: float = SOC_WINDOW_EPS,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """When a UAV charging from ``soc_percent`` at ``t_s`` is inside the SoC window
+    ``[lo, hi]`` (:meth:`BiddingPolicy.soc_window`): ``(ta, tb)`` in sim s.
+
+    Charging follows the paper's curve, ``SoC(t) = 100 - (100 - soc) exp(-(t - t_s) /
+    tau_s)`` (``tau_s``: :attr:`energy.EnergyParams.charge_time_constant_s`). ``ta`` is
+    ``-inf`` when the UAV is above ``lo`` already, ``+inf`` when it never gets there
+    (``lo >= 100``); ``tb`` is ``-inf`` when it is above ``hi`` already, ``+inf`` when it
+    never leaves (``hi >= 100``). The window is widened by ``eps`` first. Element-wise over
+    arrays (one row per UAV or per task); the fast simulator's arithmetic, in its order.
+    """
+    lo = np.asarray(lo, dtype=float)
+    hi = np.asarray(hi, dtype=float)
+    s0 = np.asarray(soc_percent, dtype=float)
+    head = 100.0 - s0
+    lo_w, hi_w = lo - eps, hi + eps
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a_t = t_s + tau_s * np.log(head / (100.0 - lo_w))
+        b_t = t_s + tau_s * np.log(head / (100.0 - hi_w))
+    ta = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, a_t))
+    tb = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, b_t))
+    return ta, tb
 
 
 @dataclass(frozen=True, slots=True)

@@ -28,6 +28,8 @@ accuracy samples from :func:`cell_seed` ``(seed, j)`` (cell 0: the seed itself).
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +37,18 @@ import numpy as np
 from fleet_controller.core.config import SimConfig
 from fleet_controller.core.scenario import order_schedule
 
-__all__ = ["RegionOrders", "Schedule", "cell_configs", "cell_seed", "region_orders"]
+__all__ = [
+    "RegionOrders",
+    "Schedule",
+    "auction_winner",
+    "cell_configs",
+    "cell_seed",
+    "earliest_starts",
+    "flight_out_s",
+    "offer_bound_s",
+    "offer_s",
+    "region_orders",
+]
 
 Schedule = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -165,3 +178,69 @@ def region_orders(config: SimConfig) -> RegionOrders:
         fc_positions=fcs,
     )
     return drawn.routed(_nearest(east, north, d, origin, fcs))
+
+
+# -- the auction between FCs: one arithmetic for both drivers -------------------------------
+#
+# An FC's offer for an order arriving at ``t`` is ``begin + out_s``: ``begin`` is the
+# earliest start of any of its waiting UAVs (each from its own policy's bid window for the
+# order and its SoC now, charging along the paper's curve: UavAgent.earliest_start_s, or
+# earliest_starts over the simulator's windows), but not before every order queued there
+# now was advertised once (``t + queued * advert_period_s``); ``out_s`` is the flight out.
+
+
+def flight_out_s(distance_m: float, delivery_radius_m: float, speed_m_s: float) -> float:
+    """The flight out to an order ``distance_m`` away (delivered ``delivery_radius_m`` short
+    of it, at the cruise speed)."""
+    return max(float(distance_m) - delivery_radius_m, 0.0) / speed_m_s
+
+
+def earliest_starts(t_s: float, ta: np.ndarray, tb: np.ndarray) -> np.ndarray:
+    """Each UAV's earliest start at or after ``t_s`` inside its bid window ``[ta, tb]``
+    (:func:`~fleet_controller.core.policy.soc_window_times`), ``inf`` where there is none:
+    :meth:`~fleet_controller.core.agent.UavAgent.earliest_start_s` for many UAVs."""
+    start = np.maximum(ta, t_s)
+    return np.where(start <= tb, start, np.inf)
+
+
+def offer_bound_s(t_s: float, queued: int, advert_period_s: float, out_s: float) -> float:
+    """A lower bound of :func:`offer_s` that needs no UAV: the queue, then the flight."""
+    return t_s + queued * advert_period_s + out_s
+
+
+def offer_s(
+    t_s: float,
+    starts: Iterable[float] | np.ndarray,
+    queued: int,
+    advert_period_s: float,
+    out_s: float,
+) -> float:
+    """An FC's offer for an order arriving at ``t_s``: the earliest of its waiting UAVs'
+    ``starts``, not before its ``queued`` orders were each advertised once, plus the flight
+    out ``out_s``; ``inf`` when none of them would ever bid."""
+    best = float(np.min(np.asarray(starts, dtype=float), initial=math.inf))
+    if not best < math.inf:
+        return math.inf
+    return max(best, t_s + queued * advert_period_s) + out_s
+
+
+def auction_winner(
+    candidates: Iterable[tuple[float, float, int]],
+    ask: Callable[[int], float],
+    nearest: int,
+) -> tuple[int, float]:
+    """The FC that takes an order, and its offer (``inf``: nobody offered; the nearest).
+
+    ``candidates`` are ``(bound, distance_m, fc)`` of every FC within reach, ``bound`` a
+    lower bound of its offer (:func:`offer_bound_s`); ``ask(fc)`` is its offer. The
+    earliest offer wins, then the shorter flight, then the lower FC index. The FCs are asked
+    in the order of their bounds, and no more once a bound is later than the best offer.
+    """
+    best = (math.inf, math.inf, int(nearest))
+    for bound, d, j in sorted(candidates):
+        if (bound, d, j) > best:
+            break
+        value = ask(j)
+        if (value, d, j) < best:
+            best = (value, d, j)
+    return best[2], best[0]

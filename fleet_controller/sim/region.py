@@ -16,7 +16,7 @@ import numpy as np
 
 from fleet_controller.core.config import SimConfig
 from fleet_controller.core.metrics import summarize_region
-from fleet_controller.core.region import RegionOrders, cell_configs, region_orders
+from fleet_controller.core.region import RegionOrders, auction_winner, cell_configs, region_orders
 from fleet_controller.sim.engine import SimResult, Simulation
 
 __all__ = ["run_region"]
@@ -65,21 +65,23 @@ def _auction(
         # The earliest offer wins, then the shorter flight, then the lower FC index. An
         # FC whose bound (its queue and its flight out) is later than the best offer so
         # far cannot win: the FCs are asked in the order of their bounds until then.
-        bounds = sorted(
-            (sims[j].offer_bound(t, float(row[j])), float(row[j]), j)
-            for j in np.flatnonzero(row <= reach).tolist()
+        windows: dict[int, Any] = {}
+
+        def ask(j: int) -> float:
+            value, windows[j] = sims[j].offer(t, float(row[j]), mass)  # noqa: B023
+            return value
+
+        j, value = auction_winner(
+            (
+                (sims[j].offer_bound(t, float(row[j])), float(row[j]), j)
+                for j in np.flatnonzero(row <= reach).tolist()
+            ),
+            ask,
+            int(nearest[k]),
         )
-        best = (math.inf, math.inf, int(nearest[k]), None)
-        for bound, d, j in bounds:
-            if (bound, d, j) > best[:3]:
-                break
-            value, windows = sims[j].offer(t, d, mass)
-            if (value, d, j) < best[:3]:
-                best = (value, d, j, windows)
-        j = best[2]
         fc[k] = j
-        windows = best[3] if math.isfinite(best[0]) else None
-        sims[j].feed(t, float(row[j]), mass, orders.bearing_from(k, j), windows=windows)
+        w = windows.get(j) if math.isfinite(value) else None
+        sims[j].feed(t, float(row[j]), mass, orders.bearing_from(k, j), windows=w)
     return orders.routed(fc), [s.finish() for s in sims]
 
 
