@@ -27,7 +27,16 @@ OrderRequest        distance_m: (0, MAX_DISTANCE_M]; mass_kg: [0, MAX_MASS_KG]; 
                     [-360, 360]; request_id: text of at most MAX_REQUEST_ID_CHARS
 OrderRejected       reason: free text; request: a flat JSON object of at most
                     MAX_ECHO_BYTES (see :func:`echo_of`); request_id as in OrderRequest
+OfferRequest        order_id: id; distance_m, mass_kg as in TaskAnnouncement; time_s: time
+Offer               order_id, fc: id; time_s: time; value_s: a time, NaN (null) when the FC
+                    cannot offer; queued: [0, MAX_ID]
 ==================  ==========================================================================
+
+``OfferRequest`` and ``Offer`` are the auction between FCs (``--routing auction``): a
+router asks each FC within reach when it could deliver a new order, and each answers
+(:meth:`fleet_controller.runtime.fc_service.FcService.offer`). They are
+:data:`ROUTING_TYPES`, not bus messages yet (:data:`MESSAGE_TYPES`): in one process the
+router asks the FCs directly; :func:`parse_message` reads them all the same.
 
 An id is an ``int`` (never a ``bool``) in ``[0, MAX_ID]``; a time is a finite number of
 sim seconds with ``|t| <= MAX_TIME_S``; floats accept ints (converted); enums accept their
@@ -74,6 +83,7 @@ __all__ = [
     "MAX_REQUEST_ID_CHARS",
     "MAX_TIME_S",
     "MESSAGE_TYPES",
+    "ROUTING_TYPES",
     "Award",
     "AwardKind",
     "Bid",
@@ -81,6 +91,8 @@ __all__ = [
     "DeliveryReport",
     "InvalidMessage",
     "Message",
+    "Offer",
+    "OfferRequest",
     "OrderRejected",
     "OrderRequest",
     "Outcome",
@@ -464,7 +476,62 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     OrderRejected,
 )
 
-_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in MESSAGE_TYPES}
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OfferRequest(Message):
+    """A router asks an FC when it could deliver a new order (the auction between FCs)."""
+
+    TYPE: ClassVar[str] = "offer_request"
+    order_id: int  #: the region's order
+    distance_m: float  #: from this FC
+    mass_kg: float
+    time_s: float  #: the order's arrival
+
+    def __post_init__(self) -> None:
+        _id(self, "order_id")
+        _num(self, "distance_m", 0.0, MAX_DISTANCE_M)
+        _num(self, "mass_kg", 0.0, MAX_MASS_KG)
+        _time(self)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Offer(Message):
+    """An FC's answer to an :class:`OfferRequest`: when it could deliver the order.
+
+    ``value_s`` is the earliest start of a UAV waiting there (inside its own bid window for
+    the order, charging from its SoC now), not before the ``queued`` orders were each
+    advertised once, plus the flight out; NaN (null) when none of them would ever bid.
+    """
+
+    TYPE: ClassVar[str] = "offer"
+    NAN_FIELDS: ClassVar[frozenset[str]] = frozenset({"value_s"})
+    order_id: int
+    fc: int  #: the FC's index in the region
+    time_s: float  #: the order's arrival, as asked
+    value_s: float = math.nan
+    queued: int = 0
+
+    def __post_init__(self) -> None:
+        _id(self, "order_id")
+        _id(self, "fc")
+        _time(self)
+        v = self.value_s
+        if isinstance(v, float) and math.isnan(v):
+            pass
+        else:
+            _time(self, "value_s")
+        _id(self, "queued")
+
+    @property
+    def value(self) -> float:
+        """``value_s``, or ``inf`` when the FC cannot offer (for comparing offers)."""
+        return math.inf if math.isnan(self.value_s) else self.value_s
+
+
+#: The messages of the auction between FCs (read by :func:`parse_message`, not on the bus).
+ROUTING_TYPES: tuple[type[Message], ...] = (OfferRequest, Offer)
+
+_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (*MESSAGE_TYPES, *ROUTING_TYPES)}
 
 
 def message_from_dict(data: Mapping[str, Any]) -> Message:
