@@ -346,7 +346,6 @@ def test_an_auction_is_deterministic_and_one_fc_is_the_paper() -> None:
 @pytest.mark.parametrize(
     ("extra", "match"),
     [
-        (["--routing", "auction"], "--routing auction runs in the fast simulator"),
         (["--web", "127.0.0.1:0"], "--web shows one FC"),
         (["--base-port", "FREE"], "--base-port takes one FC"),
     ],

@@ -264,6 +264,12 @@ def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
     for flag in ("web", "dashboard", "record", "geojson"):
         if getattr(args, flag, None):
             raise ConfigError(f"--{flag} shows one FC; it is not supported with --fcs yet")
+    if args.processes > 1 and cfg.sim.n_fcs > 1 and cfg.sim.routing == "auction":
+        raise ConfigError(
+            f"--processes {args.processes} with --routing auction: the auction's router asks "
+            "every FC for an offer when an order arrives, so the FCs run in one process; "
+            "drop --processes, or use --routing nearest"
+        )
     from fleet_controller.runtime.region import cell_live_configs
 
     cell_live_configs(cfg)  # refuses what one FC's options cannot give several

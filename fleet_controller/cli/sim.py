@@ -70,7 +70,11 @@ def add_config_arguments(p: argparse.ArgumentParser, *, horizon: bool = True) ->
         "--fc-spacing", type=float, metavar="M", help="grid spacing (default: the longest order)"
     )
     r.add_argument(
-        "--routing", choices=list(ROUTINGS), help="which FC takes an order (default: nearest)"
+        "--routing",
+        choices=list(ROUTINGS),
+        help="which FC takes an order (default: nearest): the nearest FC, or an auction "
+        "between the FCs within reach when it arrives (fleet sim; fleet run in one process; "
+        "fleet fc takes the nearest FC's orders only)",
     )
 
 

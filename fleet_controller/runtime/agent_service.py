@@ -362,6 +362,17 @@ class AgentService:
             return False, "not landed and disarmed"
         return True, ""
 
+    def earliest_start_s(self, distance_m: float, mass_kg: float, *, after_s: float) -> float:
+        """This UAV's answer to an FC's quote for a new order ``(distance_m, mass_kg)``
+        arriving at ``after_s``: when, charging from the SoC it measures now, it would bid
+        to go (:meth:`~fleet_controller.core.agent.UavAgent.earliest_start_s`); ``inf``
+        when it is not available (not waiting, stood down, link or battery not healthy)."""
+        if not self.available()[0]:
+            return math.inf
+        return self.agent.earliest_start_s(
+            distance_m, mass_kg, self.soc(), self.clock.now(), after_s=after_s
+        )
+
     def _changed(self) -> None:
         self._status_changed.set()
         if self.on_change is not None:

@@ -66,6 +66,8 @@ from fleet_controller.core.messages import (
     BidKind,
     DeliveryReport,
     InvalidMessage,
+    Offer,
+    OfferRequest,
     OrderRejected,
     OrderRequest,
     Outcome,
@@ -76,6 +78,7 @@ from fleet_controller.core.messages import (
     parse_order_request,
 )
 from fleet_controller.core.orders import Order
+from fleet_controller.core.region import flight_out_s, offer_s
 from fleet_controller.core.validation import (
     MAX_PAYLOAD_BYTES,
     BadInput,
@@ -188,6 +191,12 @@ class FcService:
     first_task_id : int, optional
         Where a new FC's task ids start (:func:`random_first_task_id` over a shared bus);
         a restarted one goes on from its store. Default: 1.
+    delivery_radius_m : float, default 0
+        How far short of the customer a delivery ends (for :meth:`offer`'s flight out).
+
+    With ``--routing auction`` the schedule starts empty: a router asks the FC for an
+    :meth:`offer` when an order arrives, and gives it the orders it wins
+    (:meth:`take_order`).
     """
 
     def __init__(
@@ -210,8 +219,10 @@ class FcService:
         mission_extra_s: float = 300.0,
         drain_s: float = 0.5,
         first_task_id: int | None = None,
+        delivery_radius_m: float = 0.0,
     ) -> None:
         self.fc = fc
+        self.delivery_radius_m = float(delivery_radius_m)
         self.bus = bus
         self.clock = clock
         self.arrival, self.dist, self.mass, self.bearing = schedule
@@ -385,6 +396,68 @@ class FcService:
                 self.fc.add_order(order)
             elif self.store is not None:
                 self.store.write_meta(cursor)
+
+    def take_order(
+        self, arrival_s: float, distance_m: float, mass_kg: float, bearing_deg: float
+    ) -> int:
+        """Take an order routed here while running (``--routing auction``): it joins the
+        schedule and is revealed at the next slot, as a generated order is. Orders come
+        in arrival order. Returns its order id (its place in the schedule)."""
+        n = self.arrival.size
+        if n and arrival_s < self.arrival[n - 1]:
+            raise ValueError(
+                f"an order routed at {arrival_s!r} s arrives before the last, at "
+                f"{float(self.arrival[n - 1])!r} s"
+            )
+        # after a restart the cursor may be past the schedule: the ids taken stay taken
+        # (the padding is never revealed, the cursor is past it)
+        pad = max(0, self.next_generated - n)
+        self.arrival, self.dist, self.mass, self.bearing = (
+            np.concatenate((np.asarray(col, dtype=float), np.full(pad, np.nan), [v]))
+            for col, v in (
+                (self.arrival, arrival_s),
+                (self.dist, distance_m),
+                (self.mass, mass_kg),
+                (self.bearing, bearing_deg),
+            )
+        )
+        return self.arrival.size - 1
+
+    def queued_orders(self) -> int:
+        """Orders in the queue, counting those that arrived and are revealed at the next
+        slot."""
+        return len(self.fc.queue) + max(0, self.arrival.size - self.next_generated)
+
+    def offer(self, request: OfferRequest, starts: Mapping[int, float], *, fc: int = 0) -> Offer:
+        """When this FC could deliver the order of ``request`` (the auction between FCs).
+
+        ``starts`` holds each UAV's earliest start for the order, as its agent computes it
+        (:meth:`~fleet_controller.core.agent.UavAgent.earliest_start_s`, from its own
+        policy and SoC); the FC takes the earliest of the UAVs it counts as waiting
+        (:meth:`available`), not before every order queued here was advertised once, plus
+        the flight out (:func:`~fleet_controller.core.region.offer_s`, the simulator's
+        arithmetic). No offer (NaN) once the horizon is reached. ``fc``: this FC's index.
+        """
+        queued = self.queued_orders()
+        value = math.inf
+        if request.time_s < self.horizon_s and not self.done.is_set():
+            waiting = self.available()
+            value = offer_s(
+                request.time_s,
+                [starts.get(u, math.inf) for u in waiting],
+                queued,
+                self.fc.advert_period_s,
+                flight_out_s(
+                    request.distance_m, self.delivery_radius_m, self.energy_params.speed_m_s
+                ),
+            )
+        return Offer(
+            order_id=request.order_id,
+            fc=fc,
+            time_s=request.time_s,
+            value_s=value if math.isfinite(value) else math.nan,
+            queued=queued,
+        )
 
     async def submit(
         self,

@@ -300,6 +300,7 @@ async def open_fleet(
     agent_class: Callable[..., AgentService] = AgentService,
     before_close: Callable[[LiveRun], Awaitable[None]] | None = None,
     schedule: tuple[Any, Any, Any, Any] | None = None,
+    controller_clock: ClockView | None = None,
 ) -> AsyncIterator[LiveRun]:
     """Start a run (FC and/or agents), yield it running, and stop it cleanly on exit.
 
@@ -323,6 +324,9 @@ async def open_fleet(
         schedule: The FC's generated orders ``(arrival_s, distance_m, mass_kg,
             bearing_deg)``; default the paper's draw from the seed (one FC of a region
             gets those routed to it, :mod:`fleet_controller.runtime.region`).
+        controller_clock: With the embedded emulator: the FC's and agents' clock (e.g.
+            another FC's, so that a region's FCs share one sim time); default ``clock``
+            from the instant the vehicles are ready.
 
     On exit the FC and the orders file stop first, then the agents (missions stop with
     them), then every vehicle that is not on the ground is sent home and waited for
@@ -348,6 +352,7 @@ async def open_fleet(
             agent_class=agent_class,
             before_close=before_close,
             schedule=schedule,
+            controller_clock=controller_clock,
         ) as run:
             yield run
     except BaseExceptionGroup as group:
@@ -376,6 +381,7 @@ async def _open_fleet(
     agent_class: Callable[..., AgentService],
     before_close: Callable[[LiveRun], Awaitable[None]] | None,
     schedule: tuple[Any, Any, Any, Any] | None,
+    controller_clock: ClockView | None,
 ) -> AsyncIterator[LiveRun]:
     sim = config.sim
     if sim.fcs is not None:
@@ -419,7 +425,7 @@ async def _open_fleet(
                 vehicles = [every[i] for i in ids]
                 # The controller's sim time starts when the vehicles are ready (they booted
                 # on the same clock before it): the schedule and horizon start there.
-                clock = base.since(base.now())
+                clock = base.since(base.now()) if controller_clock is None else controller_clock
         # else: after the vehicles are up
         run.clock = clock = clock or ScaledClock(config.speedup)
         if bus is None:
@@ -460,6 +466,7 @@ async def _open_fleet(
                 drain_s=0.0 if ids else 0.5,
                 # on a shared bus: ids of its own, so that another FC there is noticed
                 first_task_id=random_first_task_id() if mqtt_url is not None else None,
+                delivery_radius_m=sim.delivery_radius_m,
             )
             if resumed:
                 log.warning("resumed %d orders at sim %.0f s", len(fc_core.records), clock.now())

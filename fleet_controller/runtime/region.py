@@ -12,6 +12,15 @@ own vehicles were ready, as one FC alone does, so each FC has its own operation 
 The record is the region's (:func:`fleet_controller.core.metrics.summarize_region`): each
 FC measured over its own period, the live keys summed (late slots, rejected orders) or
 listed per FC.
+
+``--routing auction`` (one process): the FCs share one sim time, FC 0's (each FC opens when
+its vehicles are ready, so the others open a little after 0), and a router
+(:func:`route_by_auction`) holds the auction of
+:mod:`fleet_controller.core.region` at each order's arrival. It asks each FC within reach
+for an :class:`~fleet_controller.core.messages.Offer`
+(:meth:`~fleet_controller.runtime.fc_service.FcService.offer`, from each of its agents'
+:meth:`~fleet_controller.runtime.agent_service.AgentService.earliest_start_s`) and gives
+the order to the winner (:meth:`~fleet_controller.runtime.fc_service.FcService.take_order`).
 """
 
 from __future__ import annotations
@@ -19,6 +28,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import logging
+import math
 import multiprocessing
 import queue
 import signal
@@ -33,9 +44,17 @@ import numpy as np
 
 from energy.geo import offset_latlon
 from fleet_controller.core.errors import ConfigError
+from fleet_controller.core.messages import OfferRequest
 from fleet_controller.core.metrics import summarize_region
-from fleet_controller.core.region import RegionOrders, cell_configs, region_orders
-from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.core.region import (
+    RegionOrders,
+    auction_winner,
+    cell_configs,
+    flight_out_s,
+    offer_bound_s,
+    region_orders,
+)
+from fleet_controller.runtime.clock import ClockView, ScaledClock
 from fleet_controller.runtime.fleet import LiveConfig, LiveRun, fleet_metrics, open_fleet
 from mav_sim import DEFAULT_HOME
 
@@ -47,8 +66,18 @@ __all__ = [
     "merge_outcomes",
     "open_region",
     "region_metrics",
+    "route_by_auction",
     "run_region_live",
 ]
+
+log = logging.getLogger("fleet_controller.runtime.region")
+
+#: What ``--routing auction`` needs, and what it says to a run that cannot give it.
+_AUCTION_HERE = (
+    "--routing auction needs every FC of the region in one process, where its router asks "
+    "each FC for an offer when an order arrives: run them with fleet run --fcs N --routing "
+    "auction (without --processes)"
+)
 
 
 def _suffixed(path: str | None, j: int) -> str | None:
@@ -58,7 +87,9 @@ def _suffixed(path: str | None, j: int) -> str | None:
     return str(p.with_name(f"{p.stem}-fc{j}{p.suffix}"))
 
 
-def cell_live_config(config: LiveConfig, j: int, *, default_home: bool = True) -> LiveConfig:
+def cell_live_config(
+    config: LiveConfig, j: int, *, default_home: bool = True, routed_here: bool = False
+) -> LiveConfig:
     """FC ``j``'s own :class:`LiveConfig`: its cell (seed, fleet) and its home, east and
     north of ``config.home`` by its position. Without ``config.home`` the positions are
     from CMAC (the emulator's home), or, with ``default_home=False`` (a split FC, whose
@@ -66,6 +97,8 @@ def cell_live_config(config: LiveConfig, j: int, *, default_home: bool = True) -
 
     A split deployment runs ``fleet fc`` and the ``fleet agent`` processes of FC ``j``
     with it (``--fc-index j``). One FC at the origin is ``config`` as the paper runs it.
+    ``routed_here``: the region's router runs with this FC (:func:`open_region`, one
+    process); without it ``--routing auction`` is refused.
     """
     sim = config.sim
     if sim.fcs is None:
@@ -74,11 +107,13 @@ def cell_live_config(config: LiveConfig, j: int, *, default_home: bool = True) -
         return config
     if isinstance(j, bool) or not isinstance(j, int) or not 0 <= j < sim.n_fcs:
         raise ConfigError(f"--fc-index must be in 0..{sim.n_fcs - 1}, got {j!r}")
-    if sim.n_fcs > 1 and sim.routing != "nearest":
+    if sim.n_fcs > 1 and sim.routing == "auction" and not routed_here:
         raise ConfigError(
-            f"--routing {sim.routing} runs in the fast simulator (fleet sim); in the loop "
-            "orders go to the nearest FC (--routing nearest)"
+            f"{_AUCTION_HERE}; a split FC (fleet fc --fc-index J) takes the orders of the "
+            "nearest FC: use --routing nearest there"
         )
+    if sim.n_fcs > 1 and sim.routing not in ("nearest", "auction"):
+        raise ConfigError(f"--routing {sim.routing} runs in the fast simulator (fleet sim) only")
     east, north = sim.fcs[j]
     cell = cell_configs(sim)[j]
     if config.home is None and (not default_home or (east, north) == (0.0, 0.0)):
@@ -106,7 +141,7 @@ def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
         raise ConfigError("--base-port takes one FC; with --fcs the ports are picked free")
     return [
         dataclasses.replace(
-            cell_live_config(config, j),
+            cell_live_config(config, j, routed_here=True),
             tlog=_suffixed(config.tlog, j),
             store_path=_suffixed(config.store_path, j),
             state_dir=None if config.state_dir is None else f"{config.state_dir}/fc{j}",
@@ -118,18 +153,41 @@ def cell_live_configs(config: LiveConfig) -> list[LiveConfig]:
 @dataclass
 class RegionRun:
     """A running region: its FCs' runs (``runs[k]`` is FC ``indices[k]``) and the routed
-    orders."""
+    orders (with ``--routing auction``, routed up to ``orders_routed`` as they arrive)."""
 
     config: LiveConfig
     orders: RegionOrders
     runs: list[LiveRun] = field(default_factory=list)
     clock: ScaledClock | None = None
     indices: list[int] = field(default_factory=list)  #: the FC index of each run
+    #: ``--routing auction``: the router's task, the orders routed so far (the first
+    #: ``orders_routed`` of ``orders``) and how many offers it asked for
+    router: asyncio.Task[None] | None = None
+    orders_routed: int | None = None
+    offers: int = 0
     _started_perf: float = field(default_factory=time.perf_counter)
 
     async def wait(self, stop: asyncio.Event | None = None) -> None:
-        """Until every FC reached its horizon, or ``stop`` is set."""
-        await asyncio.gather(*(r.wait(stop) for r in self.runs))
+        """Until every FC reached its horizon, or ``stop`` is set (a router that fails
+        raises its error here)."""
+        runs = asyncio.ensure_future(asyncio.gather(*(r.wait(stop) for r in self.runs)))
+        try:
+            if self.router is not None:
+                await asyncio.wait([runs, self.router], return_when=asyncio.FIRST_COMPLETED)
+                if self.router.done() and not self.router.cancelled():
+                    self.router.result()  # its error, if it failed
+            await runs
+        finally:
+            if not runs.done():
+                runs.cancel()
+                await asyncio.gather(runs, return_exceptions=True)
+
+    def placed(self) -> np.ndarray | None:
+        """Which orders were handed to an FC (``--routing auction``), else None (all of
+        them, each FC revealing its own up to its end)."""
+        if self.orders_routed is None:
+            return None
+        return np.arange(self.orders.arrival_s.size) < self.orders_routed
 
 
 @contextlib.asynccontextmanager
@@ -159,14 +217,97 @@ async def open_region(
     region = RegionRun(config, orders, clock=clock or ScaledClock(config.speedup))
     cells = cell_live_configs(config)
     wanted = range(len(cells)) if fcs is None else fcs
+    auction = config.sim.routing == "auction" and len(cells) > 1
+    if auction and list(wanted) != list(range(len(cells))):
+        raise ConfigError(_AUCTION_HERE)
+    empty = tuple(np.empty(0) for _ in range(4))
     async with AsyncExitStack() as stack:
+        shared: ClockView | None = None  # with an auction: FC 0's sim time, for every FC
         for j in wanted:
             run = await stack.enter_async_context(
-                open_fleet(cells[j], clock=region.clock, schedule=orders.schedule(j), **kwargs)
+                open_fleet(
+                    cells[j],
+                    clock=region.clock,
+                    schedule=empty if auction else orders.schedule(j),
+                    controller_clock=shared,
+                    **kwargs,
+                )
             )
+            if auction and shared is None and isinstance(run.clock, ClockView):
+                shared = run.clock
             region.runs.append(run)
             region.indices.append(j)
+        if auction:
+            region.orders_routed = 0
+            region.router = asyncio.create_task(
+                route_by_auction(region), name="fleet[region].router"
+            )
+            stack.push_async_callback(_cancelled, region.router)  # first, on the way out
         yield region
+
+
+async def _cancelled(task: asyncio.Task[None]) -> None:
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+
+
+async def route_by_auction(region: RegionRun) -> None:
+    """Route the region's orders as they arrive: the auction between FCs, in the loop.
+
+    At each order's arrival ``t`` (on the FCs' shared clock; an order that arrived before
+    the router started is routed at once, with its own arrival time), every FC within
+    ``distance_max_m`` is asked for an offer in the order of its bound, as the fast
+    simulator asks (:func:`~fleet_controller.core.region.auction_winner`); the winner
+    takes the order. Orders from the horizon on are not placed.
+    """
+    cfg = region.config
+    sim = cfg.sim
+    runs = dict(zip(region.indices, region.runs, strict=True))
+    clock = region.runs[0].clock
+    assert clock is not None
+    nearest = region.orders
+    fc = nearest.fc.copy()
+    reach = sim.distance_max_m
+    period = sim.advert_period_s
+
+    def out_s(d: float) -> float:
+        return flight_out_s(d, sim.delivery_radius_m, sim.energy.speed_m_s)
+
+    for k in range(nearest.arrival_s.size):
+        t = float(nearest.arrival_s[k])
+        if t >= cfg.horizon_s:
+            break
+        await clock.sleep_until(t)
+        row = nearest.distances_from_fcs(k)
+        mass = float(nearest.mass_kg[k])
+
+        def ask(j: int) -> float:
+            request = OfferRequest(order_id=k, distance_m=float(row[j]), mass_kg=mass, time_s=t)  # noqa: B023
+            run = runs[j]
+            assert run.fc is not None
+            starts = {
+                s.uav_id: s.earliest_start_s(request.distance_m, mass, after_s=t)  # noqa: B023
+                for s in run.agents
+            }
+            region.offers += 1
+            return run.fc.offer(request, starts, fc=j).value
+
+        candidates = []
+        for j in np.flatnonzero(row <= reach).tolist():
+            fc_j = runs[j].fc
+            assert fc_j is not None
+            candidates.append(
+                (offer_bound_s(t, fc_j.queued_orders(), period, out_s(row[j])), float(row[j]), j)
+            )
+        j, value = auction_winner(candidates, ask, int(nearest.fc[k]))
+        winner = runs[j].fc
+        assert winner is not None
+        winner.take_order(t, float(row[j]), mass, nearest.bearing_from(k, j))
+        fc[k] = j
+        region.orders = nearest.routed(fc)
+        region.orders_routed = k + 1
+        if not math.isfinite(value):
+            log.info("order %d at %.0f s: no FC could offer; FC %d (nearest) takes it", k, t, j)
 
 
 @dataclass(frozen=True, slots=True)
@@ -189,14 +330,26 @@ def region_metrics(region: RegionRun) -> dict[str, Any]:
     """The region's record: every FC's ``fleet_metrics`` merged, and ``fcs`` per FC."""
     outcomes = [FcOutcome.of(j, r) for j, r in zip(region.indices, region.runs, strict=True)]
     return merge_outcomes(
-        region.config, outcomes, region.orders, time.perf_counter() - region._started_perf
+        region.config,
+        outcomes,
+        region.orders,
+        time.perf_counter() - region._started_perf,
+        routed=region.placed(),
     )
 
 
 def merge_outcomes(
-    config: LiveConfig, outcomes: Sequence[FcOutcome], orders: RegionOrders, wall_s: float
+    config: LiveConfig,
+    outcomes: Sequence[FcOutcome],
+    orders: RegionOrders,
+    wall_s: float,
+    *,
+    routed: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """The region's record from every FC's :class:`FcOutcome` (in any order)."""
+    """The region's record from every FC's :class:`FcOutcome` (in any order).
+
+    ``routed``: which orders were handed to an FC (``--routing auction``); default all.
+    """
     sim = config.sim
     assert sim.fcs is not None
     outcomes = sorted(outcomes, key=lambda o: o.fc)
@@ -207,6 +360,8 @@ def merge_outcomes(
     # (each FC in the loop ends its operation period at its own time).
     end_s = np.array([c["sim_hours"] * 3600.0 for c in cells])
     placed = orders.arrival_s < end_s[orders.fc]
+    if routed is not None:
+        placed &= routed
     conf = sim.to_dict()
     conf["speedup"] = config.speedup
     conf["autopilot"] = config.autopilot
@@ -245,6 +400,8 @@ async def run_region_live(
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise ConfigError(f"processes must be a whole number >= 1, got {processes!r}")
     n = config.sim.n_fcs
+    if processes > 1 and n > 1 and config.sim.routing == "auction":
+        raise ConfigError(f"--processes {processes}: {_AUCTION_HERE}")
     if processes == 1 or n == 1:
         async with open_region(config, **kwargs) as region:
             await region.wait(stop)
