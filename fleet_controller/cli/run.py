@@ -396,7 +396,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=1,
         metavar="P",
         help="with --fcs: run the FCs in P processes (FC j in process j mod P), each with "
-        "its fleets' emulators; for large regions, one per core",
+        "its fleets' emulators; for large regions, one per core (--routing nearest only: "
+        "an auction runs its FCs in one process)",
     )
     add_flight_rates_argument(r)
     r.add_argument("--state-dir", metavar="DIR", help="save/resume each agent's policy here")
