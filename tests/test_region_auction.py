@@ -165,14 +165,7 @@ def test_an_fc_offers_from_its_waiting_uavs_and_takes_the_orders_it_won() -> Non
 # -- refused --------------------------------------------------------------------------------
 
 
-def test_fleet_run_refuses_an_auction_over_several_processes_and_fleet_fc_refuses_it() -> None:
-    bad = subprocess.run(
-        [*FLEET, "run", "--fcs", "2", "--vehicles", "2", "--hours", "0.01",
-         "--routing", "auction", "--processes", "2"],
-        capture_output=True, text=True, check=False, timeout=60,
-    )  # fmt: skip
-    assert bad.returncode == 2, bad.stderr
-    assert "--processes 2 with --routing auction" in bad.stderr, bad.stderr
+def test_fleet_fc_refuses_an_auction_naming_the_flag() -> None:
     split = subprocess.run(
         [*FLEET, "fc", "--fcs", "2", "--fc-index", "1", "--routing", "auction",
          "--mqtt", "mqtt://127.0.0.1:1/x", "--hours", "0.01"],
@@ -180,19 +173,23 @@ def test_fleet_run_refuses_an_auction_over_several_processes_and_fleet_fc_refuse
     )  # fmt: skip
     assert split.returncode == 2, split.stderr
     assert "--routing auction needs every FC of the region in one process" in split.stderr
+    assert "use --routing nearest there" in split.stderr
 
 
 @pytest.mark.asyncio
-async def test_run_region_live_refuses_an_auction_over_processes() -> None:
+async def test_a_region_routed_by_auction_opens_only_with_its_router() -> None:
+    """Some FCs of an auction elsewhere and nothing to tell them FC 0's sim time (what
+    ``run_region_live`` gives its processes): refused before anything starts."""
     from fleet_controller.runtime.fleet import LiveConfig
-    from fleet_controller.runtime.region import open_region, run_region_live
+    from fleet_controller.runtime.region import open_region
 
     sim = SimConfig.from_mapping({"fcs": 2, "uavs": 1, "routing": "auction"})
     cfg = LiveConfig(sim=sim, hours=0.01, speedup=100.0)
-    with pytest.raises(ConfigError, match="--processes 2: --routing auction needs every FC"):
-        await run_region_live(cfg, processes=2)
     with pytest.raises(ConfigError, match="--routing auction needs every FC"):
         async with open_region(cfg, fcs=[1]):
+            pass
+    with pytest.raises(ConfigError, match="FC 0 opens first"):
+        async with open_region(cfg, fcs=[1, 0], on_epoch=lambda e: None):
             pass
 
 
@@ -279,3 +276,30 @@ async def test_an_auction_in_the_loop_agrees_with_the_fast_simulator() -> None:
     med_live = statistics.median(r["delivery_time_median_min"] for r in live_runs)
     assert abs(med_live - med_sim) <= 0.35 * max(med_sim, med_live) + 1.0, (med_sim, med_live)
     assert sum(r["lost"] for r in live_runs) == 0
+
+
+@pytest.mark.network
+@pytest.mark.asyncio
+async def test_an_auction_over_two_processes_routes_each_order_once(tmp_path) -> None:
+    """``--processes 2 --routing auction``: the router in the parent asks each process
+    for its FC's offers and hands every order before the horizon to exactly one FC."""
+    from fleet_controller.runtime.fleet import LiveConfig
+    from fleet_controller.runtime.region import run_region_live
+    from fleet_controller.transports.store import OrderStore
+
+    sim = SimConfig.from_mapping({**LOOP, "tau_min": 4.0, "seed": 3})
+    hours = 0.5
+    cfg = LiveConfig(sim=sim, hours=hours, speedup=500.0, store_path=str(tmp_path / "o.sqlite"))
+    record = await asyncio.wait_for(run_region_live(cfg, processes=2), 90)
+    drawn = region_orders(sim)
+    n = int(np.count_nonzero(drawn.arrival_s < hours * 3600))
+    assert record["config"]["routing"] == "auction" and n > 5
+    assert record["orders"] == n == sum(f["orders"] for f in record["fcs"])
+    arrivals = []
+    for j, f in enumerate(record["fcs"]):
+        with OrderStore(tmp_path / f"o-fc{j}.sqlite") as store:
+            stored = [s.order.arrival_s for s in store.load()]
+        assert len(stored) == f["orders"]
+        arrivals.extend(stored)
+    assert sorted(arrivals) == pytest.approx(drawn.arrival_s[:n].tolist())  # each order once
+    assert record["lost"] == 0 and record["airborne_at_end"] == []

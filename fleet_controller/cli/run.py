@@ -264,12 +264,6 @@ def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
     for flag in ("web", "dashboard", "record", "geojson"):
         if getattr(args, flag, None):
             raise ConfigError(f"--{flag} shows one FC; it is not supported with --fcs yet")
-    if args.processes > 1 and cfg.sim.n_fcs > 1 and cfg.sim.routing == "auction":
-        raise ConfigError(
-            f"--processes {args.processes} with --routing auction: the auction's router asks "
-            "every FC for an offer when an order arrives, so the FCs run in one process; "
-            "drop --processes, or use --routing nearest"
-        )
     from fleet_controller.runtime.region import cell_live_configs
 
     cell_live_configs(cfg)  # refuses what one FC's options cannot give several
@@ -396,8 +390,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=1,
         metavar="P",
         help="with --fcs: run the FCs in P processes (FC j in process j mod P), each with "
-        "its fleets' emulators; for large regions, one per core (--routing nearest only: "
-        "an auction runs its FCs in one process)",
+        "its fleets' emulators; for large regions, one per core (with --routing auction "
+        "the router runs in the parent and asks each process for its FCs' offers)",
     )
     add_flight_rates_argument(r)
     r.add_argument("--state-dir", metavar="DIR", help="save/resume each agent's policy here")

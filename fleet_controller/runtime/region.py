@@ -34,7 +34,7 @@ import multiprocessing
 import queue
 import signal
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +44,7 @@ import numpy as np
 
 from energy.geo import offset_latlon
 from fleet_controller.core.errors import ConfigError
-from fleet_controller.core.messages import OfferRequest
+from fleet_controller.core.messages import Offer, OfferRequest, parse_message
 from fleet_controller.core.metrics import summarize_region
 from fleet_controller.core.region import (
     RegionOrders,
@@ -55,6 +55,7 @@ from fleet_controller.core.region import (
     region_orders,
 )
 from fleet_controller.runtime.clock import ClockView, ScaledClock
+from fleet_controller.runtime.fc_service import FcService
 from fleet_controller.runtime.fleet import LiveConfig, LiveRun, fleet_metrics, open_fleet
 from mav_sim import DEFAULT_HOME
 
@@ -196,6 +197,8 @@ async def open_region(
     *,
     fcs: Sequence[int] | None = None,
     clock: ScaledClock | None = None,
+    epoch: Callable[[], Awaitable[float]] | None = None,
+    on_epoch: Callable[[float], None] | None = None,
     **kwargs: Any,
 ) -> AsyncIterator[RegionRun]:
     """Start the FCs of ``config.sim.fcs`` (each an :func:`open_fleet`) and yield them.
@@ -204,6 +207,12 @@ async def open_region(
     :func:`run_region_live` with ``processes``). ``clock``: the region's clock (default a
     new :class:`ScaledClock`). ``kwargs`` go to each :func:`open_fleet`. On exit every FC
     stops and brings its vehicles home, the last started first.
+
+    With ``--routing auction`` the FCs share FC 0's sim time (FC 0 opens first, the others
+    take its clock) and, with every FC here, the router runs here
+    (:func:`route_by_auction`). With some FCs elsewhere (``processes``), the router runs
+    in the parent: where FC 0 runs, ``on_epoch`` is told the instant on ``clock`` at which
+    FC 0's sim time starts; elsewhere ``epoch`` is awaited for it before an FC opens.
     """
     if config.sim.fcs is None:
         raise ConfigError("open_region needs sim.fcs (FC positions); one FC is open_fleet")
@@ -216,14 +225,21 @@ async def open_region(
     orders = region_orders(config.sim)
     region = RegionRun(config, orders, clock=clock or ScaledClock(config.speedup))
     cells = cell_live_configs(config)
-    wanted = range(len(cells)) if fcs is None else fcs
+    wanted = list(range(len(cells)) if fcs is None else fcs)
     auction = config.sim.routing == "auction" and len(cells) > 1
-    if auction and list(wanted) != list(range(len(cells))):
+    routed_here = wanted == list(range(len(cells)))
+    if auction and not routed_here and epoch is None and on_epoch is None:
         raise ConfigError(_AUCTION_HERE)
+    if auction and 0 in wanted and wanted[0] != 0:
+        raise ConfigError(f"with --routing auction FC 0 opens first here, got FCs {wanted}")
     empty = tuple(np.empty(0) for _ in range(4))
     async with AsyncExitStack() as stack:
         shared: ClockView | None = None  # with an auction: FC 0's sim time, for every FC
         for j in wanted:
+            if auction and shared is None and j != 0:
+                if epoch is None:
+                    raise ConfigError(_AUCTION_HERE)
+                shared = region.clock.since(await epoch())
             run = await stack.enter_async_context(
                 open_fleet(
                     cells[j],
@@ -233,11 +249,14 @@ async def open_region(
                     **kwargs,
                 )
             )
-            if auction and shared is None and isinstance(run.clock, ClockView):
+            if auction and shared is None:
+                assert isinstance(run.clock, ClockView)
                 shared = run.clock
+                if on_epoch is not None:
+                    on_epoch(shared.epoch_s)
             region.runs.append(run)
             region.indices.append(j)
-        if auction:
+        if auction and routed_here:
             region.orders_routed = 0
             region.router = asyncio.create_task(
                 route_by_auction(region), name="fleet[region].router"
@@ -246,33 +265,36 @@ async def open_region(
         yield region
 
 
-async def _cancelled(task: asyncio.Task[None]) -> None:
+async def _cancelled(task: asyncio.Task[Any]) -> None:
     task.cancel()
     await asyncio.gather(task, return_exceptions=True)
 
 
-async def route_by_auction(region: RegionRun) -> None:
-    """Route the region's orders as they arrive: the auction between FCs, in the loop.
+def fc_offer(run: LiveRun, request: OfferRequest, fc: int) -> Offer:
+    """FC ``fc``'s :class:`~fleet_controller.core.messages.Offer` for ``request``, from
+    the earliest starts of its agents (all in this process)."""
+    assert run.fc is not None
+    starts = {
+        s.uav_id: s.earliest_start_s(request.distance_m, request.mass_kg, after_s=request.time_s)
+        for s in run.agents
+    }
+    return run.fc.offer(request, starts, fc=fc)
 
-    At each order's arrival ``t`` (on the FCs' shared clock; an order that arrived before
-    the router started is routed at once, with its own arrival time), every FC within
-    ``distance_max_m`` is asked for an offer in the order of its bound, as the fast
-    simulator asks (:func:`~fleet_controller.core.region.auction_winner`); the winner
-    takes the order. Orders from the horizon on are not placed.
-    """
+
+#: ``decide(k, t, row, mass, within, nearest)``: the FC that takes order ``k`` (arriving
+#: at ``t``, ``row[j]`` m from FC ``j``, FCs ``within`` in reach) and its offer.
+Decide = Callable[[int, float, np.ndarray, float, list[int], int], Awaitable[tuple[int, float]]]
+#: ``take(fc, arrival_s, distance_m, mass_kg, bearing_deg)``: hand an order to an FC.
+Take = Callable[[int, float, float, float, float], None]
+
+
+async def _route(region: RegionRun, clock: Any, decide: Decide, take: Take) -> None:
+    """Route the region's orders as they arrive (see :func:`route_by_auction`)."""
     cfg = region.config
-    sim = cfg.sim
-    runs = dict(zip(region.indices, region.runs, strict=True))
-    clock = region.runs[0].clock
-    assert clock is not None
     nearest = region.orders
     fc = nearest.fc.copy()
-    reach = sim.distance_max_m
-    period = sim.advert_period_s
-
-    def out_s(d: float) -> float:
-        return flight_out_s(d, sim.delivery_radius_m, sim.energy.speed_m_s)
-
+    reach = cfg.sim.distance_max_m
+    region.orders_routed = 0
     for k in range(nearest.arrival_s.size):
         t = float(nearest.arrival_s[k])
         if t >= cfg.horizon_s:
@@ -280,34 +302,54 @@ async def route_by_auction(region: RegionRun) -> None:
         await clock.sleep_until(t)
         row = nearest.distances_from_fcs(k)
         mass = float(nearest.mass_kg[k])
-
-        def ask(j: int) -> float:
-            request = OfferRequest(order_id=k, distance_m=float(row[j]), mass_kg=mass, time_s=t)  # noqa: B023
-            run = runs[j]
-            assert run.fc is not None
-            starts = {
-                s.uav_id: s.earliest_start_s(request.distance_m, mass, after_s=t)  # noqa: B023
-                for s in run.agents
-            }
-            region.offers += 1
-            return run.fc.offer(request, starts, fc=j).value
-
-        candidates = []
-        for j in np.flatnonzero(row <= reach).tolist():
-            fc_j = runs[j].fc
-            assert fc_j is not None
-            candidates.append(
-                (offer_bound_s(t, fc_j.queued_orders(), period, out_s(row[j])), float(row[j]), j)
-            )
-        j, value = auction_winner(candidates, ask, int(nearest.fc[k]))
-        winner = runs[j].fc
-        assert winner is not None
-        winner.take_order(t, float(row[j]), mass, nearest.bearing_from(k, j))
+        within = np.flatnonzero(row <= reach).tolist()
+        j, value = await decide(k, t, row, mass, within, int(nearest.fc[k]))
+        take(j, t, float(row[j]), mass, nearest.bearing_from(k, j))
         fc[k] = j
         region.orders = nearest.routed(fc)
         region.orders_routed = k + 1
         if not math.isfinite(value):
             log.info("order %d at %.0f s: no FC could offer; FC %d (nearest) takes it", k, t, j)
+
+
+async def route_by_auction(region: RegionRun) -> None:
+    """Route the region's orders as they arrive: the auction between FCs, in the loop.
+
+    At each order's arrival ``t`` (on the FCs' shared clock; an order that arrived before
+    the router started is routed at once, with its own arrival time), every FC within
+    ``distance_max_m`` is asked for an offer (:func:`fc_offer`) in the order of its bound,
+    as the fast simulator asks (:func:`~fleet_controller.core.region.auction_winner`);
+    the winner takes the order. Orders from the horizon on are not placed.
+    """
+    sim = region.config.sim
+    runs = dict(zip(region.indices, region.runs, strict=True))
+    clock = region.runs[0].clock
+    assert clock is not None
+
+    def fc_of(j: int) -> FcService:
+        service = runs[j].fc
+        assert service is not None
+        return service
+
+    async def decide(
+        k: int, t: float, row: np.ndarray, mass: float, within: list[int], nearest: int
+    ) -> tuple[int, float]:
+        def ask(j: int) -> float:
+            region.offers += 1
+            request = OfferRequest(order_id=k, distance_m=float(row[j]), mass_kg=mass, time_s=t)
+            return fc_offer(runs[j], request, j).value
+
+        out = [flight_out_s(row[j], sim.delivery_radius_m, sim.energy.speed_m_s) for j in within]
+        candidates = [
+            (offer_bound_s(t, fc_of(j).queued_orders(), sim.advert_period_s, o), float(row[j]), j)
+            for j, o in zip(within, out, strict=True)
+        ]
+        return auction_winner(candidates, ask, nearest)
+
+    def take(j: int, t: float, d: float, m: float, b: float) -> None:
+        fc_of(j).take_order(t, d, m, b)
+
+    await _route(region, clock, decide, take)
 
 
 @dataclass(frozen=True, slots=True)
@@ -395,13 +437,15 @@ async def run_region_live(
 
     ``processes`` > 1 spreads the FCs over that many processes (FC ``j`` in process
     ``j % processes``), each with its FCs' emulators and services in one event loop, all
-    on clocks with one origin on the wall clock: a large region uses every core.
+    on clocks with one origin on the wall clock: a large region uses every core. With
+    ``--routing auction`` the router runs here, in the parent: at each order it asks the
+    FCs within reach for their offers, each in its process, all at once (asking every FC
+    picks the winner that asking in the order of the bounds picks), and hands the order
+    to the winner's process; the FCs share FC 0's sim time.
     """
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise ConfigError(f"processes must be a whole number >= 1, got {processes!r}")
     n = config.sim.n_fcs
-    if processes > 1 and n > 1 and config.sim.routing == "auction":
-        raise ConfigError(f"--processes {processes}: {_AUCTION_HERE}")
     if processes == 1 or n == 1:
         async with open_region(config, **kwargs) as region:
             await region.wait(stop)
@@ -412,10 +456,12 @@ async def run_region_live(
     results = ctx.Queue()
     origin = time.time()
     groups = [list(range(k, n, processes)) for k in range(min(processes, n))]
+    auction = config.sim.routing == "auction"
+    inboxes = [ctx.Queue() if auction else None for _ in groups]
     workers = [
         ctx.Process(
             target=_region_worker,
-            args=(config, group, origin, halt, results, kwargs),
+            args=(config, group, origin, halt, results, kwargs, inboxes[k]),
             name=f"fleet-region-{k}",
             daemon=True,
         )
@@ -423,18 +469,27 @@ async def run_region_live(
     ]
     for w in workers:
         w.start()
+    router = _RemoteRouter(config, groups, inboxes, origin) if auction else None
     outcomes: list[FcOutcome] = []
     errors: list[str] = []
     grace_s = config.land_timeout_s + 30.0  # for the others to land and report, once halted
     halted_at: float | None = None
     try:
         while len(outcomes) < n:
+            if router is not None and (failed := router.failure()) is not None:
+                errors.append(failed)
             if halted_at is None and (errors or (stop is not None and stop.is_set())):
                 halt.set()  # one FC failed, or the run is stopped: every FC lands and reports
                 halted_at = time.monotonic()
+                if router is not None:
+                    router.stop()
             got = await asyncio.to_thread(_get, results, 0.2)
             if isinstance(got, FcOutcome):
                 outcomes.append(got)
+                continue
+            if isinstance(got, tuple):  # the auction's traffic
+                if router is not None and halted_at is None:
+                    router.handle(got)
                 continue
             if got is not None:
                 errors.append(got)
@@ -449,6 +504,8 @@ async def run_region_live(
                 break
     finally:
         halt.set()
+        if router is not None:
+            await router.close()
         for w in workers:
             await asyncio.to_thread(w.join, grace_s)
             if w.is_alive():
@@ -459,7 +516,106 @@ async def run_region_live(
             + "; ".join(errors or ["a process ended without a word"])
         )
     wall_s = time.perf_counter() - started
-    return merge_outcomes(config, outcomes, region_orders(config.sim), wall_s)
+    if router is None:
+        return merge_outcomes(config, outcomes, region_orders(config.sim), wall_s)
+    region = router.region
+    return merge_outcomes(config, outcomes, region.orders, wall_s, routed=region.placed())
+
+
+#: Wall seconds the router waits for an FC's offer in another process (then: no offer).
+OFFER_TIMEOUT_S = 2.0
+
+
+class _RemoteRouter:
+    """The auction's router in the parent of a region over processes (see
+    :func:`run_region_live`). It talks to each worker through that worker's inbox
+    (``("epoch", t)``, ``("ask", id, OfferRequest dict, fc)``, ``("take", fc, t, d, m,
+    b)``); the workers answer on the shared results queue (``("epoch", t)``,
+    ``("ready", k)``, ``("offer", id, Offer dict)``), read by :meth:`handle`."""
+
+    def __init__(
+        self, config: LiveConfig, groups: list[list[int]], inboxes: list[Any], origin: float
+    ) -> None:
+        self.config = config
+        self.groups = groups
+        self.inboxes = inboxes
+        self.where = {j: k for k, g in enumerate(groups) for j in g}
+        self.origin = origin
+        self.region = RegionRun(config, region_orders(config.sim))
+        self.epoch_s: float | None = None
+        self.ready: set[int] = set()
+        self.task: asyncio.Task[None] | None = None
+        self._pending: dict[int, asyncio.Future[Offer]] = {}
+        self._next_id = 0
+
+    def handle(self, item: tuple[Any, ...]) -> None:
+        kind = item[0]
+        if kind == "epoch" and self.epoch_s is None:
+            self.epoch_s = float(item[1])
+            for inbox in self.inboxes:
+                inbox.put(("epoch", self.epoch_s))
+        elif kind == "ready":
+            self.ready.add(int(item[1]))
+            if len(self.ready) == len(self.groups) and self.task is None:
+                self.task = asyncio.create_task(self._run(), name="fleet[region].router")
+        elif kind == "offer":
+            fut = self._pending.pop(int(item[1]), None)
+            offer = parse_message(item[2], expect=Offer)
+            if fut is not None and not fut.done() and isinstance(offer, Offer):
+                fut.set_result(offer)
+
+    def failure(self) -> str | None:
+        """Why the router stopped, if it failed."""
+        t = self.task
+        if t is None or not t.done() or t.cancelled() or t.exception() is None:
+            return None
+        return f"the auction's router: {t.exception()!r}"
+
+    def stop(self) -> None:
+        if self.task is not None:
+            self.task.cancel()
+
+    async def close(self) -> None:
+        if self.task is not None:
+            await _cancelled(self.task)
+
+    async def _run(self) -> None:
+        assert self.epoch_s is not None
+        clock = ScaledClock(self.config.speedup, origin=self.origin, time_fn=time.time)
+        region = self.region
+        loop = asyncio.get_running_loop()
+
+        async def decide(
+            k: int, t: float, row: np.ndarray, mass: float, within: list[int], nearest: int
+        ) -> tuple[int, float]:
+            asked: dict[int, asyncio.Future[Offer]] = {}
+            for j in within:
+                rid = self._next_id
+                self._next_id += 1
+                asked[j] = self._pending[rid] = loop.create_future()
+                request = OfferRequest(order_id=k, distance_m=float(row[j]), mass_kg=mass, time_s=t)
+                self.inboxes[self.where[j]].put(("ask", rid, request.to_dict(), j))
+            region.offers += len(asked)
+            if asked:
+                await asyncio.wait(asked.values(), timeout=OFFER_TIMEOUT_S)
+            values = {}
+            for j, fut in asked.items():
+                if fut.done():
+                    values[j] = fut.result().value
+                else:
+                    fut.cancel()
+                    values[j] = math.inf
+                    log.warning("order %d: FC %d did not offer within %g s", k, j, OFFER_TIMEOUT_S)
+            self._pending = {r: f for r, f in self._pending.items() if not f.done()}
+            # every FC was asked: no bound prunes any (the winner is the same)
+            return auction_winner(
+                [(-math.inf, float(row[j]), j) for j in within], values.__getitem__, nearest
+            )
+
+        def take(j: int, t: float, d: float, m: float, b: float) -> None:
+            self.inboxes[self.where[j]].put(("take", j, t, d, m, b))
+
+        await _route(region, clock.since(self.epoch_s), decide, take)
 
 
 def _get(q: Any, timeout_s: float) -> Any:
@@ -476,30 +632,73 @@ def _region_worker(
     halt: Any,
     results: Any,
     kwargs: dict[str, Any],
+    inbox: Any = None,
 ) -> None:
     """One process of a region: FCs ``fcs``; each FC's outcome (or error text) to
-    ``results``. The parent stops it with ``halt``, never with a signal."""
+    ``results``. The parent stops it with ``halt``, never with a signal. With ``inbox``
+    (``--routing auction``) it also answers the parent's router (:class:`_RemoteRouter`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent asks, with ``halt``
+    me = multiprocessing.current_process().name
 
     async def main() -> None:
         stop = asyncio.Event()
+        runs: dict[int, LiveRun] = {}
+        epoch_at: asyncio.Future[float] = asyncio.get_running_loop().create_future()
 
         async def watch() -> None:
             while not halt.is_set():
                 await asyncio.sleep(0.2)
             stop.set()
 
+        async def serve() -> None:
+            while True:
+                item = await asyncio.to_thread(_get, inbox, 0.2)
+                if item is None:
+                    continue
+                if item[0] == "epoch" and not epoch_at.done():
+                    epoch_at.set_result(float(item[1]))
+                elif item[0] == "ask":
+                    _, rid, data, j = item
+                    request = parse_message(data, expect=OfferRequest)
+                    if isinstance(request, OfferRequest) and j in runs:
+                        offer = fc_offer(runs[j], request, j)
+                        results.put(("offer", rid, offer.to_dict()))
+                elif item[0] == "take":
+                    _, j, t, d, m, b = item
+                    fc = runs[j].fc
+                    assert fc is not None
+                    fc.take_order(t, d, m, b)
+
+        async def epoch() -> float:
+            stopped = asyncio.create_task(stop.wait())
+            try:
+                await asyncio.wait([epoch_at, stopped], return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                stopped.cancel()
+            if not epoch_at.done():
+                raise RuntimeError("stopped before FC 0 opened")
+            return epoch_at.result()
+
         clock = ScaledClock(config.speedup, origin=origin, time_fn=time.time)
-        watcher = asyncio.create_task(watch())
+        tasks = [asyncio.create_task(watch())]
+        routing: dict[str, Any] = {}
+        if inbox is not None:
+            tasks.append(asyncio.create_task(serve()))
+            routing = {"epoch": epoch, "on_epoch": lambda e: results.put(("epoch", e))}
         try:
-            async with open_region(config, fcs=fcs, clock=clock, **kwargs) as region:
+            async with open_region(config, fcs=fcs, clock=clock, **routing, **kwargs) as region:
+                runs.update(zip(region.indices, region.runs, strict=True))
+                if inbox is not None:
+                    results.put(("ready", fcs[0]))  # process k runs FCs k, k + P, ...
                 await region.wait(stop)
         finally:
-            watcher.cancel()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
         for j, run in zip(region.indices, region.runs, strict=True):
             results.put(FcOutcome.of(j, run))
 
     try:
         asyncio.run(main())
     except BaseException as exc:  # the parent reports it; nothing is lost silently
-        results.put(f"{multiprocessing.current_process().name}: FCs {fcs}: {exc!r}")
+        results.put(f"{me}: FCs {fcs}: {exc!r}")
