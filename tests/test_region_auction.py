@@ -303,3 +303,48 @@ async def test_an_auction_over_two_processes_routes_each_order_once(tmp_path) ->
         arrivals.extend(stored)
     assert sorted(arrivals) == pytest.approx(drawn.arrival_s[:n].tolist())  # each order once
     assert record["lost"] == 0 and record["airborne_at_end"] == []
+
+
+@pytest.mark.parametrize("strategy", ["least-confident", "reservation"])
+def test_simulation_offer_from_the_core_arithmetic_routes_exactly_the_same(
+    strategy: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``Simulation.offer`` and ``offer_bound`` written with the core's functions (what
+    engine.py can call) route a region's orders and play its FCs exactly as they do now."""
+    from fleet_controller.core.region import cell_configs
+    from fleet_controller.sim.engine import Simulation
+    from fleet_controller.sim.region import _auction
+
+    cfg = SimConfig.from_mapping(
+        {"fcs": 4, "fc_spacing_m": 3000.0, "uavs": 5, "tau_min": 8.0, "weeks": 0.3,
+         "seed": 4, "routing": "auction", "strategy": strategy}
+    )  # fmt: skip
+    before, results = _auction(cfg, region_orders(cfg), cell_configs(cfg), {})
+
+    def offer(self: Simulation, t: float, distance_m: float, mass_kg: float) -> tuple:
+        self._check_arrival(t)
+        self.advance(t)
+        windows = self.order_windows(t, distance_m, mass_kg)
+        ta, tb = (
+            self.order_windows(t, distance_m, mass_kg, any_bid=False)
+            if self._reserves.any()
+            else windows
+        )
+        out = flight_out_s(distance_m, self.cfg.delivery_radius_m, self.params.speed_m_s)
+        starts = earliest_starts(t, ta, tb)
+        return offer_s(t, starts, len(self.fc.queue), self._period, out), windows
+
+    def offer_bound(self: Simulation, t: float, distance_m: float) -> float:
+        self._check_arrival(t)
+        self.advance(t)
+        out = flight_out_s(distance_m, self.cfg.delivery_radius_m, self.params.speed_m_s)
+        return offer_bound_s(t, len(self.fc.queue), self._period, out)
+
+    monkeypatch.setattr(Simulation, "offer", offer)
+    monkeypatch.setattr(Simulation, "offer_bound", offer_bound)
+    after, results_after = _auction(cfg, region_orders(cfg), cell_configs(cfg), {})
+    np.testing.assert_array_equal(before.fc, after.fc)
+    for a, b in zip(results, results_after, strict=True):
+        assert {k: v for k, v in a.metrics.items() if k != "wall_s"} == {
+            k: v for k, v in b.metrics.items() if k != "wall_s"
+        }
