@@ -6,7 +6,7 @@ the twin-agreement rule of ``tests/test_live.py`` (see ``bench_twin.agree``) to 
 records. Prints wall time, the CPU of the whole process tree and each child's peak RSS.
 
     python3 benchmarks/bench_region_live.py --fcs 2 --vehicles 250 --processes 2 \\
-        --speedup 100 --hours 1 --seeds 1
+        --speedup 100 --hours 1 --seeds 1 [--routing auction]
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--tau", type=float, help="per FC (default: 15 min x 25 / vehicles)")
+    ap.add_argument("--routing", default="nearest", help="which FC takes an order")
     args = ap.parse_args()
     tau = args.tau if args.tau is not None else 15.0 * 25 / args.vehicles
     sims, runs = [], []
@@ -48,6 +49,7 @@ def main() -> None:
                 "seed": seed,
                 "xi": 0.55,
                 "weeks": args.hours / 168,
+                "routing": args.routing,
             }
         )
         sims.append(run_trial(cfg))
@@ -59,7 +61,7 @@ def main() -> None:
             *("--fcs", str(args.fcs), "--vehicles", str(args.vehicles)),
             *("--processes", str(args.processes), "--tau", str(tau)),
             *("--hours", str(args.hours), "--speedup", str(args.speedup)),
-            *("--seed", str(seed), "--json"),
+            *("--seed", str(seed), "--routing", args.routing, "--json"),
         ]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         w0 = time.perf_counter()
@@ -72,7 +74,8 @@ def main() -> None:
         nominal = args.hours * 3600 / args.speedup
         sim = sims[-1]
         print(
-            f"seed {seed}: {args.fcs} x {args.vehicles} vehicles at {args.speedup:g}x: wall "
+            f"seed {seed}: {args.fcs} x {args.vehicles} vehicles at {args.speedup:g}x, routing "
+            f"{args.routing}: wall "
             f"{wall:.1f} s for {args.hours:g} h (nominal {nominal:.0f} s), CPU {cpu:.1f} s "
             f"({100 * cpu / wall:.0f} %), peak RSS of a process {after.ru_maxrss / 1024:.0f} MB",
             flush=True,

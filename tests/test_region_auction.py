@@ -178,7 +178,7 @@ def test_fleet_fc_refuses_an_auction_naming_the_flag() -> None:
 
 @pytest.mark.asyncio
 async def test_a_region_routed_by_auction_opens_only_with_its_router() -> None:
-    """Some FCs of an auction elsewhere and nothing to tell them FC 0's sim time (what
+    """Some FCs of an auction elsewhere and nothing to tell when the region starts (what
     ``run_region_live`` gives its processes): refused before anything starts."""
     from fleet_controller.runtime.fleet import LiveConfig
     from fleet_controller.runtime.region import open_region
@@ -187,9 +187,6 @@ async def test_a_region_routed_by_auction_opens_only_with_its_router() -> None:
     cfg = LiveConfig(sim=sim, hours=0.01, speedup=100.0)
     with pytest.raises(ConfigError, match="--routing auction needs every FC"):
         async with open_region(cfg, fcs=[1]):
-            pass
-    with pytest.raises(ConfigError, match="FC 0 opens first"):
-        async with open_region(cfg, fcs=[1, 0], on_epoch=lambda e: None):
             pass
 
 
@@ -216,6 +213,8 @@ async def test_fleet_run_routes_each_order_by_auction_to_exactly_one_fc(tmp_path
     async with open_region(cfg) as region:
         shared = region.runs[0].clock
         assert all(r.clock is shared for r in region.runs)  # one sim time for the auction
+        # every FC opened once every vehicle was ready, one after the other from sim 0
+        assert all(r.fc is not None and r.fc._started_s >= 0.0 for r in region.runs)
         await asyncio.wait_for(region.wait(), 60)
     record = region_metrics(region)
     drawn = region_orders(sim)

@@ -61,6 +61,7 @@ __all__ = [
     "free_udp_base_port",
     "home_fields",
     "link_config",
+    "open_emulated_vehicles",
     "open_fleet",
     "reserve_udp_block",
     "vehicle_clock_rate",
@@ -300,7 +301,6 @@ async def open_fleet(
     agent_class: Callable[..., AgentService] = AgentService,
     before_close: Callable[[LiveRun], Awaitable[None]] | None = None,
     schedule: tuple[Any, Any, Any, Any] | None = None,
-    controller_clock: ClockView | None = None,
 ) -> AsyncIterator[LiveRun]:
     """Start a run (FC and/or agents), yield it running, and stop it cleanly on exit.
 
@@ -324,9 +324,6 @@ async def open_fleet(
         schedule: The FC's generated orders ``(arrival_s, distance_m, mass_kg,
             bearing_deg)``; default the paper's draw from the seed (one FC of a region
             gets those routed to it, :mod:`fleet_controller.runtime.region`).
-        controller_clock: With the embedded emulator: the FC's and agents' clock (e.g.
-            another FC's, so that a region's FCs share one sim time); default ``clock``
-            from the instant the vehicles are ready.
 
     On exit the FC and the orders file stop first, then the agents (missions stop with
     them), then every vehicle that is not on the ground is sent home and waited for
@@ -352,7 +349,6 @@ async def open_fleet(
             agent_class=agent_class,
             before_close=before_close,
             schedule=schedule,
-            controller_clock=controller_clock,
         ) as run:
             yield run
     except BaseExceptionGroup as group:
@@ -381,7 +377,6 @@ async def _open_fleet(
     agent_class: Callable[..., AgentService],
     before_close: Callable[[LiveRun], Awaitable[None]] | None,
     schedule: tuple[Any, Any, Any, Any] | None,
-    controller_clock: ClockView | None,
 ) -> AsyncIterator[LiveRun]:
     sim = config.sim
     if sim.fcs is not None:
@@ -425,7 +420,7 @@ async def _open_fleet(
                 vehicles = [every[i] for i in ids]
                 # The controller's sim time starts when the vehicles are ready (they booted
                 # on the same clock before it): the schedule and horizon start there.
-                clock = base.since(base.now()) if controller_clock is None else controller_clock
+                clock = base.since(base.now())
         # else: after the vehicles are up
         run.clock = clock = clock or ScaledClock(config.speedup)
         if bus is None:
@@ -609,6 +604,18 @@ def home_fields(home: tuple[float, ...] | None) -> dict[str, float]:
     if len(home) == 3:
         fields["home_alt_m"] = float(home[2])
     return fields
+
+
+async def open_emulated_vehicles(
+    stack: AsyncExitStack, config: LiveConfig, clock: ScaledClock | ClockView
+) -> tuple[list[Vehicle], Any]:
+    """The embedded emulator's vehicles for ``config`` on ``clock`` (entered on ``stack``
+    and ready) and the emulator: what :func:`open_fleet` opens itself without
+    ``vehicles``, for a caller that starts the controllers later on a clock of its own (a
+    region routed by auction, whose FCs start together)."""
+    run = LiveRun(config)
+    vehicles = await _open_vehicles(stack, config, fleet_soh(config.sim), run, clock)
+    return vehicles, run.emulator
 
 
 async def _open_vehicles(

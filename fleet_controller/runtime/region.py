@@ -13,9 +13,9 @@ The record is the region's (:func:`fleet_controller.core.metrics.summarize_regio
 FC measured over its own period, the live keys summed (late slots, rejected orders) or
 listed per FC.
 
-``--routing auction`` (one process): the FCs share one sim time, FC 0's (each FC opens when
-its vehicles are ready, so the others open a little after 0), and a router
-(:func:`route_by_auction`) holds the auction of
+``--routing auction``: the FCs share one sim time (every FC's vehicles are opened first,
+then every FC starts at 0 together), and a router (:func:`route_by_auction`; over
+processes, in the parent) holds the auction of
 :mod:`fleet_controller.core.region` at each order's arrival. It asks each FC within reach
 for an :class:`~fleet_controller.core.messages.Offer`
 (:meth:`~fleet_controller.runtime.fc_service.FcService.offer`, from each of its agents'
@@ -54,9 +54,15 @@ from fleet_controller.core.region import (
     offer_bound_s,
     region_orders,
 )
-from fleet_controller.runtime.clock import ClockView, ScaledClock
+from fleet_controller.runtime.clock import ScaledClock
 from fleet_controller.runtime.fc_service import FcService
-from fleet_controller.runtime.fleet import LiveConfig, LiveRun, fleet_metrics, open_fleet
+from fleet_controller.runtime.fleet import (
+    LiveConfig,
+    LiveRun,
+    fleet_metrics,
+    open_emulated_vehicles,
+    open_fleet,
+)
 from mav_sim import DEFAULT_HOME
 
 __all__ = [
@@ -198,7 +204,6 @@ async def open_region(
     fcs: Sequence[int] | None = None,
     clock: ScaledClock | None = None,
     epoch: Callable[[], Awaitable[float]] | None = None,
-    on_epoch: Callable[[float], None] | None = None,
     **kwargs: Any,
 ) -> AsyncIterator[RegionRun]:
     """Start the FCs of ``config.sim.fcs`` (each an :func:`open_fleet`) and yield them.
@@ -208,11 +213,11 @@ async def open_region(
     new :class:`ScaledClock`). ``kwargs`` go to each :func:`open_fleet`. On exit every FC
     stops and brings its vehicles home, the last started first.
 
-    With ``--routing auction`` the FCs share FC 0's sim time (FC 0 opens first, the others
-    take its clock) and, with every FC here, the router runs here
-    (:func:`route_by_auction`). With some FCs elsewhere (``processes``), the router runs
-    in the parent: where FC 0 runs, ``on_epoch`` is told the instant on ``clock`` at which
-    FC 0's sim time starts; elsewhere ``epoch`` is awaited for it before an FC opens.
+    With ``--routing auction`` the FCs share one sim time: every FC's vehicles are opened
+    first, and then every FC starts at sim time 0 at once (the instant ``epoch`` returns,
+    on ``clock``; default: when the last vehicle here is ready). With every FC here, the
+    router runs here too (:func:`route_by_auction`); with some elsewhere, ``epoch`` is
+    needed (:func:`run_region_live` with ``processes``: the router is in the parent).
     """
     if config.sim.fcs is None:
         raise ConfigError("open_region needs sim.fcs (FC positions); one FC is open_fleet")
@@ -228,35 +233,30 @@ async def open_region(
     wanted = list(range(len(cells)) if fcs is None else fcs)
     auction = config.sim.routing == "auction" and len(cells) > 1
     routed_here = wanted == list(range(len(cells)))
-    if auction and not routed_here and epoch is None and on_epoch is None:
+    if auction and not routed_here and epoch is None:
         raise ConfigError(_AUCTION_HERE)
-    if auction and 0 in wanted and wanted[0] != 0:
-        raise ConfigError(f"with --routing auction FC 0 opens first here, got FCs {wanted}")
-    empty = tuple(np.empty(0) for _ in range(4))
     async with AsyncExitStack() as stack:
-        shared: ClockView | None = None  # with an auction: FC 0's sim time, for every FC
-        for j in wanted:
-            if auction and shared is None and j != 0:
-                if epoch is None:
-                    raise ConfigError(_AUCTION_HERE)
-                shared = region.clock.since(await epoch())
-            run = await stack.enter_async_context(
-                open_fleet(
-                    cells[j],
-                    clock=region.clock,
-                    schedule=empty if auction else orders.schedule(j),
-                    controller_clock=shared,
-                    **kwargs,
+        if not auction:
+            for j in wanted:
+                run = await stack.enter_async_context(
+                    open_fleet(cells[j], clock=region.clock, schedule=orders.schedule(j), **kwargs)
                 )
+                region.runs.append(run)
+                region.indices.append(j)
+            yield region
+            return
+        opened = [await open_emulated_vehicles(stack, cells[j], region.clock) for j in wanted]
+        start = region.clock.now() if epoch is None else await epoch()
+        shared = region.clock.since(start)
+        empty = tuple(np.empty(0) for _ in range(4))
+        for j, (vehicles, emulator) in zip(wanted, opened, strict=True):
+            run = await stack.enter_async_context(
+                open_fleet(cells[j], clock=shared, vehicles=vehicles, schedule=empty, **kwargs)
             )
-            if auction and shared is None:
-                assert isinstance(run.clock, ClockView)
-                shared = run.clock
-                if on_epoch is not None:
-                    on_epoch(shared.epoch_s)
+            run.emulator = emulator
             region.runs.append(run)
             region.indices.append(j)
-        if auction and routed_here:
+        if routed_here:
             region.orders_routed = 0
             region.router = asyncio.create_task(
                 route_by_auction(region), name="fleet[region].router"
@@ -530,7 +530,7 @@ class _RemoteRouter:
     """The auction's router in the parent of a region over processes (see
     :func:`run_region_live`). It talks to each worker through that worker's inbox
     (``("epoch", t)``, ``("ask", id, OfferRequest dict, fc)``, ``("take", fc, t, d, m,
-    b)``); the workers answer on the shared results queue (``("epoch", t)``,
+    b)``); the workers answer on the shared results queue (``("vehicles", k)``,
     ``("ready", k)``, ``("offer", id, Offer dict)``), read by :meth:`handle`."""
 
     def __init__(
@@ -543,17 +543,25 @@ class _RemoteRouter:
         self.origin = origin
         self.region = RegionRun(config, region_orders(config.sim))
         self.epoch_s: float | None = None
+        self.vehicles_ready: set[int] = set()
         self.ready: set[int] = set()
         self.task: asyncio.Task[None] | None = None
         self._pending: dict[int, asyncio.Future[Offer]] = {}
         self._next_id = 0
 
     def handle(self, item: tuple[Any, ...]) -> None:
+        """One message of a worker: its vehicles are ready (once all are, every FC starts
+        now: the epoch goes to every worker), its FCs are open (once all are, routing
+        starts), or an offer."""
         kind = item[0]
-        if kind == "epoch" and self.epoch_s is None:
-            self.epoch_s = float(item[1])
-            for inbox in self.inboxes:
-                inbox.put(("epoch", self.epoch_s))
+        if kind == "vehicles":
+            self.vehicles_ready.add(int(item[1]))
+            if len(self.vehicles_ready) == len(self.groups) and self.epoch_s is None:
+                self.epoch_s = ScaledClock(
+                    self.config.speedup, origin=self.origin, time_fn=time.time
+                ).now()
+                for inbox in self.inboxes:
+                    inbox.put(("epoch", self.epoch_s))
         elif kind == "ready":
             self.ready.add(int(item[1]))
             if len(self.ready) == len(self.groups) and self.task is None:
@@ -670,13 +678,14 @@ def _region_worker(
                     fc.take_order(t, d, m, b)
 
         async def epoch() -> float:
+            results.put(("vehicles", fcs[0]))  # process k runs FCs k, k + P, ...
             stopped = asyncio.create_task(stop.wait())
             try:
                 await asyncio.wait([epoch_at, stopped], return_when=asyncio.FIRST_COMPLETED)
             finally:
                 stopped.cancel()
             if not epoch_at.done():
-                raise RuntimeError("stopped before FC 0 opened")
+                raise RuntimeError("stopped before the region started")
             return epoch_at.result()
 
         clock = ScaledClock(config.speedup, origin=origin, time_fn=time.time)
@@ -684,12 +693,12 @@ def _region_worker(
         routing: dict[str, Any] = {}
         if inbox is not None:
             tasks.append(asyncio.create_task(serve()))
-            routing = {"epoch": epoch, "on_epoch": lambda e: results.put(("epoch", e))}
+            routing = {"epoch": epoch}
         try:
             async with open_region(config, fcs=fcs, clock=clock, **routing, **kwargs) as region:
                 runs.update(zip(region.indices, region.runs, strict=True))
                 if inbox is not None:
-                    results.put(("ready", fcs[0]))  # process k runs FCs k, k + P, ...
+                    results.put(("ready", fcs[0]))
                 await region.wait(stop)
         finally:
             for t in tasks:
