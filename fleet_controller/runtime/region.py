@@ -441,7 +441,8 @@ async def run_region_live(
     ``--routing auction`` the router runs here, in the parent: at each order it asks the
     FCs within reach for their offers, each in its process, all at once (asking every FC
     picks the winner that asking in the order of the bounds picks), and hands the order
-    to the winner's process; the FCs share FC 0's sim time.
+    to the winner's process; the FCs share one sim time, which starts once every
+    process's vehicles are ready.
     """
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise ConfigError(f"processes must be a whole number >= 1, got {processes!r}")
