@@ -11,10 +11,18 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from fleet_controller.core.config import SimConfig
 from fleet_controller.core.errors import ConfigError
-from fleet_controller.core.messages import Offer, OfferRequest, UavStatus, parse_message
+from fleet_controller.core.messages import (
+    InvalidMessage,
+    Offer,
+    OfferRequest,
+    UavStatus,
+    parse_message,
+)
 from fleet_controller.core.policy import soc_window_times
 from fleet_controller.core.region import (
     auction_winner,
@@ -121,6 +129,36 @@ def test_offer_messages_are_validated_at_the_edge() -> None:
         {"type": "offer_request", "order_id": 7, "distance_m": 1, "mass_kg": 1},
     ):
         assert parse_message(bad).code in ("invalid", "wrong_type"), bad
+
+
+_ANY = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(10**30), max_value=10**30),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20),
+    st.lists(st.integers(), max_size=3),
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.sampled_from(["offer", "offer_request"]),
+    st.dictionaries(
+        st.sampled_from(
+            ["order_id", "fc", "time_s", "value_s", "queued", "distance_m", "mass_kg", "x"]
+        ),
+        _ANY,
+        max_size=8,
+    ),
+)
+def test_hostile_offer_messages_never_raise(kind: str, body: dict) -> None:
+    got = parse_message({"type": kind, **body})
+    assert isinstance(got, InvalidMessage | Offer | OfferRequest)
+    if not isinstance(got, InvalidMessage):
+        assert parse_message(got.to_dict()) == got or (
+            isinstance(got, Offer) and math.isnan(got.value_s)
+        )
 
 
 def test_an_fc_offers_from_its_waiting_uavs_and_takes_the_orders_it_won() -> None:
