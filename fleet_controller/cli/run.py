@@ -10,6 +10,7 @@ import logging
 import signal
 import sys
 import time
+from collections.abc import Callable
 from typing import IO, Any
 
 from fleet_controller.cli.formatting import DefaultsFormatter
@@ -187,6 +188,8 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
 
         geojson = GeoJsonExport(args.geojson)
     title = f"fleet run: {cfg.sim.uavs} UAVs, {cfg.sim.strategy}"
+    if cfg.sim.fcs is not None:
+        title = f"fleet run: {cfg.sim.n_fcs} FCs x {cfg.sim.uavs} UAVs, {cfg.sim.strategy}"
     async with web_view(args, "run", title) as source:
 
         def started(run: LiveRun) -> None:
@@ -197,6 +200,11 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
                 recorder.attach(run)
             if geojson is not None:
                 geojson.attach(run)
+
+        def started_fc(j: int, run: LiveRun) -> None:  # several FCs: each as it opens
+            for view in (source, recorder, geojson):
+                if view is not None:
+                    view.attach_fc(j, run, cfg)
 
         async def show() -> None:
             while "run" not in holder:
@@ -216,7 +224,7 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
         metrics: dict[str, Any] | None = None
         try:
             if cfg.sim.fcs is not None:
-                metrics = await _run_region(cfg, stop, holder, args.processes)
+                metrics = await _run_region(cfg, stop, holder, args.processes, started_fc)
             else:
                 metrics = await run_live(cfg, stop=stop, on_start=started)
             return metrics
@@ -233,7 +241,11 @@ async def _main(cfg: LiveConfig, args: argparse.Namespace) -> dict[str, Any]:
 
 
 async def _run_region(
-    cfg: LiveConfig, stop: asyncio.Event, holder: dict[str, Any], processes: int
+    cfg: LiveConfig,
+    stop: asyncio.Event,
+    holder: dict[str, Any],
+    processes: int,
+    on_fc_start: Callable[[int, LiveRun], None] | None = None,
 ) -> dict[str, Any]:
     """Several FCs (``--fcs``): one fleet each, on one clock; the region's record."""
     from fleet_controller.runtime.region import open_region, region_metrics, run_region_live
@@ -245,7 +257,7 @@ async def _run_region(
             flush=True,
         )
         return await run_region_live(cfg, stop=stop, processes=processes)
-    async with open_region(cfg) as region:
+    async with open_region(cfg, on_fc_start=on_fc_start) as region:
         holder["run"] = region
         await region.wait(stop)
     return region_metrics(region)
@@ -262,8 +274,12 @@ def _check_region_arguments(args: argparse.Namespace, cfg: LiveConfig) -> None:
             )
         return
     for flag in ("web", "dashboard", "record", "geojson"):
-        if getattr(args, flag, None):
-            raise ConfigError(f"--{flag} shows one FC; it is not supported with --fcs yet")
+        given = getattr(args, flag, None) not in (None, False)  # a bare --web is ""
+        if given and args.processes > 1:
+            raise ConfigError(
+                f"--{flag} with --processes {args.processes}: the view follows the FCs in "
+                "its own process; use --processes 1 (the default) to see every FC"
+            )
     from fleet_controller.runtime.region import cell_live_configs
 
     cell_live_configs(cfg)  # refuses what one FC's options cannot give several
@@ -409,17 +425,26 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="Vehicle implementation: pymavlink codec (default) or MAVSDK 4.x (no signing)",
     )
     r.add_argument("--json", action="store_true", help="print one JSON object (as fleet sim)")
-    r.add_argument("--dashboard", action="store_true", help="live terminal view")
-    o = p.add_argument_group("seeing it (docs/web.md)")
+    r.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="live terminal view (with --fcs: a row per FC, the totals, every FC's UAVs)",
+    )
+    o = p.add_argument_group(
+        "seeing it (docs/web.md; with --fcs N every FC is shown, each UAV as FC and number, "
+        "in one process: not with --processes > 1)"
+    )
     add_web_arguments(o, "the fleet")
     o.add_argument(
         "--record",
         metavar="FILE.jsonl",
-        help="write every UAV's events and SoC over time (fleet report FILE.jsonl plots them)",
+        help="write every UAV's events and SoC over time (fleet report FILE.jsonl plots them; "
+        "with --fcs each line names its FC)",
     )
     p.add_argument(
         "--geojson",
         metavar="FILE.geojson",
-        help="write the flown tracks, the FC and every order's customer as GeoJSON at the end",
+        help="write the flown tracks, the FC and every order's customer as GeoJSON at the end "
+        "(with --fcs: of every FC, each feature with its fc)",
     )
     p.set_defaults(func=run)

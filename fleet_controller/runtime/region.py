@@ -203,6 +203,7 @@ async def open_region(
     *,
     fcs: Sequence[int] | None = None,
     clock: ScaledClock | None = None,
+    on_fc_start: Callable[[int, LiveRun], None] | None = None,
     epoch: Callable[[], Awaitable[float]] | None = None,
     **kwargs: Any,
 ) -> AsyncIterator[RegionRun]:
@@ -213,11 +214,16 @@ async def open_region(
     new :class:`ScaledClock`). ``kwargs`` go to each :func:`open_fleet`. On exit every FC
     stops and brings its vehicles home, the last started first.
 
+    ``on_fc_start(j, run)`` is called as soon as FC ``j`` runs (its bus subscribed, as
+    ``run_live``'s ``on_start``), before the next FC opens: a view or a recorder attached
+    there misses nothing of an FC that started before the others.
+
     With ``--routing auction`` the FCs share one sim time: every FC's vehicles are opened
     first, and then every FC starts at sim time 0 at once (the instant ``epoch`` returns,
     on ``clock``; default: when the last vehicle here is ready). With every FC here, the
-    router runs here too (:func:`route_by_auction`); with some elsewhere, ``epoch`` is
-    needed (:func:`run_region_live` with ``processes``: the router is in the parent).
+    router runs here too (:func:`route_by_auction`), once every FC runs; with some
+    elsewhere, ``epoch`` is needed (:func:`run_region_live` with ``processes``: the
+    router is in the parent).
     """
     if config.sim.fcs is None:
         raise ConfigError("open_region needs sim.fcs (FC positions); one FC is open_fleet")
@@ -243,6 +249,8 @@ async def open_region(
                 )
                 region.runs.append(run)
                 region.indices.append(j)
+                if on_fc_start is not None:
+                    on_fc_start(j, run)
             yield region
             return
         opened = [await open_emulated_vehicles(stack, cells[j], region.clock) for j in wanted]
@@ -256,6 +264,8 @@ async def open_region(
             run.emulator = emulator
             region.runs.append(run)
             region.indices.append(j)
+            if on_fc_start is not None:
+                on_fc_start(j, run)
         if routed_here:
             region.orders_routed = 0
             region.router = asyncio.create_task(

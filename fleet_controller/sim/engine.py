@@ -26,6 +26,13 @@ A search is a few vector operations over the queue, and a landing computes the U
 windows for the whole queue at once: no Python loop over the queue, and none over the
 fleet but the one that asks the UAVs inside their windows at an auction.
 
+A large fleet (``_LISTS_FROM`` UAVs) also keeps, for each queued order whose earliest UAV
+left once, a short list of its earliest starts (``_kv``): the next departures take their
+UAV off the lists instead of reducing the whole fleet's windows again for every order they
+were the earliest for. Its auctions (``_SCREEN_FROM`` UAVs asked) score the learned
+policies' bids as vectors first and do the exact arithmetic below only for the UAVs that
+may win or are near the edge of a decision (:meth:`Simulation._screened_bids`).
+
 At an auction the simulator computes the bid of each UAV with a learned policy itself, with
 :meth:`~fleet_controller.core.policy.LinearSvmPolicy.bid`'s arithmetic in the same order
 (so the same floats), picks the best immediate bid by the FC's rule
@@ -55,7 +62,7 @@ import numpy as np
 
 import energy
 from fleet_controller.core.agent import UavAgent
-from fleet_controller.core.auction import best_immediate
+from fleet_controller.core.auction import WinnerRule, best_immediate
 from fleet_controller.core.config import WEEK_S, SimConfig
 from fleet_controller.core.errors import ConfigError
 from fleet_controller.core.fc import FulfilmentCentre
@@ -92,12 +99,80 @@ _BELOW_FULL = math.nextafter(100.0, 0.0)
 #: Bid windows are computed ahead for this many future orders.
 _CHUNK = 64
 
+
+def _list_length(uavs: int) -> int:
+    """How many of the earliest starts of each queued order are kept (``Simulation._kv``):
+    a longer list is emptied by departures less often, and costs more to keep. ``0``: no
+    lists, only the earliest start (``_qa``), computed again over the fleet for the orders
+    a departing UAV was the earliest for: cheaper for a small fleet."""
+    return 0 if uavs < _LISTS_FROM else max(2, min(16, uavs // 16))
+
+
+#: The smallest fleet whose queue keeps lists of its earliest starts (_list_length).
+_LISTS_FROM = 256
+
+#: From how many UAVs asked an auction screens their bids as vectors (_screened_bids), and
+#: how near a score, or a measured SoC to a rounding step, counts as at the edge there.
+_SCREEN_FROM = 64
+_EDGE = 1e-9
+_vexp = np.exp  # (a platform's vector exp may differ from math.exp in the last bit)
+
 _NO_EVENT = (math.inf, 0, -1, 0)
 _RESERVATION = BidKind.RESERVATION.value
 
 #: A learned policy as the auction computes its bids (Simulation._score_terms):
 #: (mu_d, sigma_d, w_d, mu_m, sigma_m, w_m, mu_soc, sigma_soc, w_soc, intercept, ||w||).
 _ScoreTerms = tuple[float, float, float, float, float, float, float, float, float, float, float]
+
+
+class _SparseRows:
+    """A (UAVs, orders) array of which only a few rows ever hold anything but ``fill``:
+    those rows alone (a window's end, which most policies never have)."""
+
+    __slots__ = ("fill", "n", "rows", "width")
+
+    def __init__(self, n: int, width: int, fill: float) -> None:
+        self.n = n
+        self.width = width
+        self.fill = fill
+        self.rows: dict[int, np.ndarray] = {}
+
+    def __contains__(self, i: int) -> bool:
+        return i in self.rows
+
+    def __bool__(self) -> bool:
+        return bool(self.rows)
+
+    def __getitem__(self, where: tuple[int, int]) -> float:
+        i, k = where
+        row = self.rows.get(i)
+        return self.fill if row is None else float(row[k])
+
+    def row(self, i: int) -> np.ndarray:
+        """UAV ``i``'s row (from now on held)."""
+        row = self.rows.get(i)
+        if row is None:
+            row = self.rows[i] = np.full(self.width, self.fill)
+        return row
+
+    def column(self, k: int) -> np.ndarray:
+        out = np.full(self.n, self.fill)
+        for i, row in self.rows.items():
+            out[i] = row[k]
+        return out
+
+    def set_column(self, k: int, values: np.ndarray) -> None:
+        for i in (values != self.fill).nonzero()[0].tolist():
+            self.row(i)
+        for i, row in self.rows.items():
+            row[k] = values[i]
+
+    def widen(self, width: int) -> None:
+        for i, row in self.rows.items():
+            wide = np.full(width, self.fill)
+            wide[: row.size] = row
+            self.rows[i] = wide
+        self.width = width
 
 
 @dataclass(slots=True)
@@ -213,11 +288,9 @@ class Simulation:
         # every task (a threshold) is "uniform": its start is in ``_uniform`` while it
         # waits, and it has no ``_ea`` row.
         self._ta = np.full((n, self._n_orders), np.inf)
-        self._tb = np.full((n, self._n_orders), np.inf)
-        self._tb_used: set[int] = set()  # UAVs whose _tb row may hold values below +inf
+        self._tb = _SparseRows(n, self._n_orders, np.inf)  # (rows of the UAVs below +inf)
         self._ea = np.full((n, self._n_orders), np.inf)
-        self._eb = np.full((n, self._n_orders), -np.inf)
-        self._eb_used: set[int] = set()  # UAVs whose _eb row may hold finite values
+        self._eb = _SparseRows(n, self._n_orders, -np.inf)  # (those that may be finite)
         self._closers: set[int] = set()
         self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
         self._uniform: dict[int, float] = {}
@@ -238,6 +311,20 @@ class Simulation:
         # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
+        # and the latest end of a window open now that closes (max of _eb over _closers)
+        self._qb = np.full(self._n_orders + 1, -np.inf)
+        # For each queued order (by id), the K earliest of those starts in ascending order:
+        # _kv the times, _ki the UAVs (-1: none), _kc how many are listed. Every waiting UAV
+        # that is not listed starts no earlier than the last one listed; _kall: those all
+        # start never (inf). _qa is _kv[0] in queue order. A UAV that leaves is taken off
+        # the lists it is on, and a list it empties is computed again from _ea: a leave
+        # costs the lists, not the fleet times the queue.
+        self._K = _list_length(n)
+        self._kv = np.full((self._K, self._n_orders), np.inf)
+        self._ki = np.full((self._K, self._n_orders), -1, dtype=np.intp)
+        self._kc = np.full(self._n_orders, -1, dtype=np.intp)
+        self._kall = np.ones(self._n_orders, dtype=bool)
+        self._rows = np.arange(self._K)[:, None]
         self._n_q = 0  # the queue's length, as of the last _queued or _dequeued
         self._out: set[int] = set()  # orders awarded and not delivered nor queued again
         # Slots the FC cursor still has to skip: applied before the queue is next read or
@@ -261,6 +348,7 @@ class Simulation:
         # (_score_terms), instead of asking its agent for a validated Bid message; None:
         # ask the agent. Read again whenever the UAV starts waiting (it learns in flight).
         self._terms: list[_ScoreTerms | None] = [None] * n
+        self._terms_arr = np.full((n, 11), np.nan)  # the same in rows (NaN: None)
         self._started: float | None = None
         self._week_ends: list[float] = []
         self._wk = 0
@@ -409,11 +497,11 @@ class Simulation:
         # bids at any SoC above lo: every window stays open
         ta = self._time_reaching(i, lo)
         self._ta[i][ids] = ta
-        if i in self._tb_used:
-            self._tb[i][ids] = np.inf
+        if i in self._tb:
+            self._tb.row(i)[ids] = np.inf
         self._ea[i][ids] = ta
-        if i in self._eb_used:
-            self._eb[i][ids] = -np.inf
+        if i in self._eb:
+            self._eb.row(i)[ids] = -np.inf
         return ta
 
     def _closing_windows_for(
@@ -421,17 +509,16 @@ class Simulation:
     ) -> np.ndarray:
         ta, tb = self._soc_window_to_time(i, lo, hi)
         self._ta[i][ids] = ta
-        self._tb[i][ids] = tb
-        self._tb_used.add(i)
+        self._tb.row(i)[ids] = tb
         ea = np.where(tb == np.inf, ta, np.inf)
         self._ea[i][ids] = ea
         closes = np.isfinite(tb)
         now = closes & (ta == -np.inf)
         if now.any():
-            self._eb_used.add(i)
+            self._eb.row(i)
             self._closers.add(i)
-        if i in self._eb_used:
-            self._eb[i][ids] = np.where(now, tb, -np.inf)
+        if i in self._eb:
+            self._eb.row(i)[ids] = np.where(now, tb, -np.inf)
         later = (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0]
         if later.size:
             self._closing.setdefault(i, []).extend(
@@ -449,7 +536,10 @@ class Simulation:
         UAV is uniform).
         """
         self._stale_lines.add(i)  # its policy may have learned: order_windows rereads it
-        self._terms[i] = self._score_terms(i)
+        terms = self._terms[i] = self._score_terms(i)
+        self._terms_arr[i] = np.nan if terms is None else terms
+        self._soc0_arr[i] = self._soc0[i]
+        self._t0_arr[i] = self._t0[i]
         self._closing.pop(i, None)
         self._closers.discard(i)
         agent = self.agents[i]
@@ -461,8 +551,8 @@ class Simulation:
                 lo = (math.ceil(lo / self._q - 1e-9) - 0.5) * self._q
             start = self._time_reaching_one(i, lo)
             self._ta[i].fill(start)
-            if i in self._tb_used:
-                self._tb[i].fill(np.inf)
+            if i in self._tb:
+                self._tb.row(i).fill(np.inf)
             self._win_end[i] = sys.maxsize
             return start
         end = min(self._n_orders, self._next_order + _CHUNK)
@@ -513,7 +603,14 @@ class Simulation:
                 if np.count_nonzero(sooner):
                     qa[sooner] = ea[sooner]
                     self._hit = None
-            if i in self._closing or i in self._closers:
+                if self._K:
+                    self._enlist(i, ea)
+            if i in self._closers:
+                n = self._n_q
+                qb = self._qb[:n]
+                np.maximum(qb, self._eb.row(i)[self._qids[:n]], out=qb)
+                self._hit = None
+            elif i in self._closing:
                 self._hit = None
             self._wfloor[i] = -np.inf
             self._n_general += 1
@@ -527,6 +624,7 @@ class Simulation:
         self._wait.remove(i)
         self._wmask[i] = False
         self._closing.pop(i, None)
+        closer = i in self._closers
         self._closers.discard(i)
         self._hit = None
         if self._uniform.pop(i, None) is not None:
@@ -534,20 +632,139 @@ class Simulation:
         self._wfloor[i] = np.inf
         self._n_general -= 1
         n = self._n_q
-        if n:
+        qids = self._qids[:n]
+        if closer:  # the window ends it had the latest of, from the others
+            qb = self._qb[:n]
+            redo = self._eb.row(i)[qids] == qb
+            redo &= qb > -np.inf
+            redo = redo.nonzero()[0]
+            if redo.size:
+                qb[redo] = self._latest_end(qids[redo])
+        if not n:
+            return
+        if not self._K:  # the orders i was the earliest for, from the other waiting UAVs
             qa = self._qa[:n]
-            qids = self._qids[:n]
             redo = self._ea[i][qids] == qa
             redo &= qa < np.inf
             redo = redo.nonzero()[0]
             if not redo.size:
                 return
-            if self._n_general:  # over the other waiting UAVs
+            if self._n_general:
                 starts = self._ea.take(qids[redo], axis=1)
                 np.maximum(starts, self._wfloor[:, None], out=starts)
                 qa[redo] = np.minimum.reduce(starts, axis=0)  # (starts.min(axis=0))
             else:
                 qa[redo] = np.inf
+            return
+        qa = self._qa[:n]
+        kc = self._kc[qids]
+        made = kc >= 0
+        # the orders whose list is not made yet and whose earliest UAV was i: make it
+        redo = self._ea[i][qids] == qa
+        redo &= qa < np.inf
+        redo &= ~made
+        redo = redo.nonzero()[0]
+        if redo.size:
+            qa[redo] = self._relist(qids[redo])
+        on = self._ki.take(qids, axis=1) == i  # (K, queue)
+        on &= made
+        cols = np.flatnonzero(on.any(axis=0))
+        if not cols.size:
+            return
+        oids = qids[cols]
+        at = on[:, cols].argmax(axis=0)  # where i is on each list (once)
+        src = self._rows + (self._rows >= at)  # the entries after it move up one
+        last = src == self._K
+        src[last] = 0
+        kv = self._kv[src, oids]
+        ki = self._ki[src, oids]
+        kv[last] = np.inf
+        ki[last] = -1
+        self._kv[:, oids] = kv
+        self._ki[:, oids] = ki
+        kc = kc[cols] - 1
+        self._kc[oids] = kc
+        empty = (kc == 0) & ~self._kall[oids]
+        if empty.any():  # computed again from the other waiting UAVs
+            kv[0, empty] = self._relist(oids[empty])
+        self._qa[cols] = kv[0]
+
+    def _latest_end(self, oids: np.ndarray) -> np.ndarray:
+        """The latest end of a window open now that closes, over ``_closers``, for each of
+        the orders ``oids``."""
+        if not self._closers:
+            return np.full(oids.size, -np.inf)
+        return np.maximum.reduce([self._eb.row(i)[oids] for i in self._closers], axis=0)
+
+    def _relist(self, oids: np.ndarray) -> np.ndarray:
+        """Compute the lists of orders ``oids`` from the waiting UAVs' windows (``_ea``);
+        their earliest starts."""
+        K = self._K
+        starts = self._ea.take(oids, axis=1)  # (UAVs, orders)
+        np.maximum(starts, self._wfloor[:, None], out=starts)
+        n = starts.shape[0]
+        cols = np.arange(oids.size)
+        if n > K:
+            idx = np.argpartition(starts, K - 1, axis=0)[:K] if K > 1 else starts.argmin(0)[None]
+            vals = starts[idx, cols]
+            if K > 1:
+                order = np.argsort(vals, axis=0, kind="stable")
+                idx = idx[order, cols]
+                vals = vals[order, cols]
+            m = K
+        else:
+            idx = np.argsort(starts, axis=0, kind="stable")
+            vals = starts[idx, cols]
+            m = n
+        listed = vals < np.inf
+        count = np.count_nonzero(listed, axis=0)
+        if m < K:
+            self._kv[m:, oids] = np.inf
+            self._ki[m:, oids] = -1
+        self._kv[:m, oids] = vals
+        np.putmask(idx, ~listed, -1)
+        self._ki[:m, oids] = idx
+        self._kc[oids] = count
+        self._kall[oids] = (count < K) | (n <= K)
+        return vals[0]
+
+    def _enlist(self, i: int, ea: np.ndarray) -> None:
+        """Put UAV ``i``, just waiting, on the lists its starts ``ea`` (queue order) belong
+        to."""
+        n = ea.size
+        qids = self._qids[:n]
+        kc = self._kc[qids]
+        # a start before the last listed one goes on; after it only if nobody else starts
+        last = self._kv[kc - 1, qids]  # (kc = 0: row K-1, inf)
+        go = ea < last
+        go |= self._kall[qids] & (ea < np.inf)
+        go &= kc >= 0  # (a list not made yet is made from _ea, with i's starts, if needed)
+        pos = np.flatnonzero(go)
+        if not pos.size:
+            return
+        oids = qids[pos]
+        v = ea[pos]
+        at = np.count_nonzero(self._kv[:, oids] <= v, axis=0)  # after the equal ones
+        off = at == self._K
+        if off.any():  # a full list of all the UAVs that start, and i starts after them
+            self._kall[oids[off]] = False
+            keep = ~off
+            pos, oids, v, at = pos[keep], oids[keep], v[keep], at[keep]
+            if not pos.size:
+                return
+        rows = self._rows
+        src = rows - (rows > at)  # the entries from there move down one
+        new_kv = self._kv[src, oids]
+        new_ki = self._ki[src, oids]
+        cols = np.arange(oids.size)
+        new_kv[at, cols] = v
+        new_ki[at, cols] = i
+        self._kv[:, oids] = new_kv
+        self._ki[:, oids] = new_ki
+        kc = kc[pos]
+        full = kc == self._K  # the last one drops off: it starts some time
+        self._kall[oids[full]] = False
+        self._kc[oids] = np.minimum(kc + 1, self._K)
 
     def _queued(self, oid: int) -> None:
         """``oid`` just joined the FC's queue (arrived, or back): index it."""
@@ -557,15 +774,23 @@ class Simulation:
         if n > self._qids.size:
             self._qids = np.concatenate((self._qids, np.zeros(n, dtype=np.intp)))
             self._qa = np.concatenate((self._qa, np.zeros(n)))
+            self._qb = np.concatenate((self._qb, np.full(n, -np.inf)))
         if q < n - 1:
             self._qids[q + 1 : n] = self._qids[q : n - 1]
             self._qa[q + 1 : n] = self._qa[q : n - 1]
+            self._qb[q + 1 : n] = self._qb[q : n - 1]
         self._qids[q] = oid
-        general = self._n_general
+        if self._closers:
+            self._qb[q] = self._latest_end(self._qids[q : q + 1])[0]
+        else:
+            self._qb[q] = -np.inf
         # (np.minimum.reduce is .min() without its Python wrapper: this runs per order)
         self._qa[q] = (
-            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor)) if general else np.inf
+            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor))
+            if self._n_general
+            else np.inf
         )
+        self._kc[oid] = -1  # its list is made when its earliest UAV leaves
         if self._hit is None:
             return
         if self._closers or self._closing:
@@ -582,6 +807,7 @@ class Simulation:
         n = self._n_q = len(self.fc.queue)
         self._qids[q:n] = self._qids[q + 1 : n + 1]
         self._qa[q:n] = self._qa[q + 1 : n + 1]
+        self._qb[q:n] = self._qb[q + 1 : n + 1]
         self._hit = None
 
     def _skip(self) -> None:
@@ -617,8 +843,7 @@ class Simulation:
             times = k0 * period + self._offsets[:n]
             hits = qa <= times
             if self._closers:  # or in a window that is still open then
-                qids = self._qids[:n]
-                ends = np.max([self._eb[i][qids] for i in self._closers], axis=0)
+                ends = self._qb[:n]
                 if p0:
                     ends = np.concatenate((ends[p0:], ends[:p0]))
                 hits |= times <= ends
@@ -716,10 +941,19 @@ class Simulation:
         task = self.fc.announce(t, len(waiting))
         if task is None:
             return
-        if self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
+        if len(waiting) >= _SCREEN_FROM:  # (the same UAVs, as an array)
+            pool = self._wmask.copy()
+            if self.skip_idle:
+                pool &= self._ta[:, task.order_id] <= t
+                if self._tb:
+                    pool &= self._tb.column(task.order_id) >= t
+            waiting = np.flatnonzero(pool)
+            if waiting.size < _SCREEN_FROM:  # (few inside their windows: one by one)
+                waiting = waiting.tolist()
+        elif self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta = self._ta[:, task.order_id].tolist()
-            if self._tb_used:
-                tb = self._tb[:, task.order_id].tolist()
+            if self._tb:
+                tb = self._tb.column(task.order_id).tolist()
                 waiting = [i for i in waiting if ta[i] <= t <= tb[i]]
             else:  # every window stays open
                 waiting = [i for i in waiting if ta[i] <= t]
@@ -728,11 +962,53 @@ class Simulation:
         now: list[tuple[float, int]] = []
         later: list[Bid] = []
         socs: dict[int, float] = {}
+        if isinstance(waiting, np.ndarray):
+            n_now = self._screened_bids(task, t, waiting, now, later, socs)
+        else:
+            self._bids(task, t, waiting, now, later, socs)
+            n_now = len(now)
+        if now:  # select_winner: the immediate bids first, by the FC's rule
+            value, w = best_immediate(now, self.fc.rule)
+            winner = Bid(task_id=task.task_id, uav_id=w, value=value, soc_percent=socs[w])
+            bids = [winner]
+        else:
+            bids = later
+        award = self.fc.resolve(task, bids)
+        if award is None:
+            return
+        self._dequeued(self.fc.queue.position(award.order_id))
+        self._out.add(award.order_id)
+        self.auctions += 1
+        w = award.uav_id
+        winner = bids[0] if len(bids) == 1 else next(b for b in bids if b.uav_id == w)
+        agent = self.agents[w]
+        if self.record_events:
+            n_bids = n_now + len(later)
+            self._log(t, "award", w, award.order_id, (n_bids, round(winner.value, 12)))
+        self._leave(w)
+        if award.kind == _RESERVATION:
+            agent.won(award, socs[w], t, wait_s=winner.value)
+            self._schedule_reservation_check(w, t)
+        else:
+            agent.won(award, socs[w], t)
+            self._take_off(w, t)
+
+    def _bids(
+        self,
+        task: Any,
+        t: float,
+        uavs: list[int],
+        now: list[tuple[float, int]],
+        later: list[Bid],
+        socs: dict[int, float],
+    ) -> None:
+        """The bids of ``uavs`` (waiting) for ``task`` at ``t``: immediate ones to ``now`` as
+        ``(value, UAV)``, the others to ``later``; each UAV's measured SoC to ``socs``."""
         observe = self._observe if self._q > 0 else None
         agents, soc0, t0, tau, exp = self.agents, self._soc0, self._t0, self._tau_c, math.exp
         terms_of = self._terms
         d, m = task.distance_m, task.mass_kg
-        for i in waiting:
+        for i in uavs:
             head = 100.0 - soc0[i]  # _soc_at_fc(i, t), inline
             soc = 100.0 - head * exp(-(t - t0[i]) / tau)
             if head > 0.0 and soc >= 100.0:
@@ -761,31 +1037,65 @@ class Simulation:
                     now.append((bid.value, i))
                 else:
                     later.append(bid)
-        if now:  # select_winner: the immediate bids first, by the FC's rule
-            value, w = best_immediate(now, self.fc.rule)
-            winner = Bid(task_id=task.task_id, uav_id=w, value=value, soc_percent=socs[w])
-            bids = [winner]
-        else:
-            bids = later
-        award = self.fc.resolve(task, bids)
-        if award is None:
-            return
-        self._dequeued(self.fc.queue.position(award.order_id))
-        self._out.add(award.order_id)
-        self.auctions += 1
-        w = award.uav_id
-        winner = bids[0] if len(bids) == 1 else next(b for b in bids if b.uav_id == w)
-        agent = self.agents[w]
-        if self.record_events:
-            n_bids = len(now) + len(later)
-            self._log(t, "award", w, award.order_id, (n_bids, round(winner.value, 12)))
-        self._leave(w)
-        if award.kind == _RESERVATION:
-            agent.won(award, socs[w], t, wait_s=winner.value)
-            self._schedule_reservation_check(w, t)
-        else:
-            agent.won(award, socs[w], t)
-            self._take_off(w, t)
+
+    def _screened_bids(
+        self,
+        task: Any,
+        t: float,
+        pool: np.ndarray,
+        now: list[tuple[float, int]],
+        later: list[Bid],
+        socs: dict[int, float],
+    ) -> int:
+        """:meth:`_bids` for a large pool: the learned policies' scores for the whole pool
+        at once, then :meth:`_bids` itself for the UAVs that may win and those near a bid's
+        edge (a score or a measured SoC close to a step, where the vector arithmetic might
+        round otherwise); so the winner and every UAV's decision are :meth:`_bids`'s.
+        Returns how many immediate bids there are (``now`` holds the ones that may win)."""
+        terms = self._terms_arr[pool]
+        linear = ~np.isnan(terms[:, 0]) & ~self._reserves[pool]
+        rest = pool[~linear]
+        if rest.size:
+            self._bids(task, t, rest.tolist(), now, later, socs)
+        n_rest = len(now)
+        pool = pool[linear]
+        if not pool.size:
+            return n_rest
+        head = 100.0 - self._soc0_arr[pool]
+        soc = 100.0 - head * _vexp(-(t - self._t0_arr[pool]) / self._tau_c)
+        np.putmask(soc, (head > 0.0) & (soc >= 100.0), _BELOW_FULL)
+        edge = np.zeros(pool.size, dtype=bool)
+        q = self._q
+        if q > 0:  # _observe, and how near each value is to a rounding step
+            x = soc * self._inv_q + 0.5 if self._inv_q else soc / q + 0.5
+            steps = np.floor(x)
+            frac = x - steps
+            edge |= (frac < _EDGE) | (frac > 1.0 - _EDGE)
+            soc = steps / self._inv_q if self._inv_q else steps * q
+        mu0, sg0, w0, mu1, sg1, w1, mu2, sg2, w2, b, norm = terms[linear].T
+        d, m = task.distance_m, task.mass_kg
+        f = (d - mu0) / sg0 * w0 + (m - mu1) / sg1 * w1 + (soc - mu2) / sg2 * w2 + b
+        edge |= np.abs(f) <= _EDGE
+        sure = (f > 0.0) & ~edge
+        n_sure = int(np.count_nonzero(sure))
+        ask = pool[edge].tolist()
+        if n_sure:
+            bidders = pool[sure]
+            if self.strategy.rule is WinnerRule.HIGHEST:  # random bids: every bidder draws
+                ask.extend(bidders.tolist())
+                n_sure = 0
+            else:
+                value = f[sure] / norm[sure]
+                if self.strategy.rule is WinnerRule.LEAST_CONFIDENT:
+                    best = float(value.min())
+                    near = value <= best + _EDGE * max(1.0, abs(best))
+                else:
+                    best = float(value.max())
+                    near = value >= best - _EDGE * max(1.0, abs(best))
+                ask.extend(bidders[near].tolist())
+                n_sure -= int(np.count_nonzero(near))
+        self._bids(task, t, ask, now, later, socs)
+        return len(now) + n_sure
 
     def _score_terms(self, i: int) -> _ScoreTerms | None:
         """What :meth:`_auction` needs to compute UAV ``i``'s bid itself: its learned
@@ -1048,10 +1358,14 @@ class Simulation:
 
         self._scaled.clear()
         self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
-        self._tb = wider(self._tb, math.inf)
+        self._tb.widen(new)
         self._ea = wider(self._ea, math.inf)
-        self._eb = wider(self._eb, -math.inf)
+        self._eb.widen(new)
         self._offsets = np.arange(new + 1) * self._period
+        self._kv = wider(self._kv, math.inf)
+        self._ki = wider(self._ki, -1).astype(np.intp)
+        self._kc = grown(self._kc, -1).astype(np.intp)
+        self._kall = grown(self._kall, 1).astype(bool)
 
     def _line(self, i: int) -> None:
         """UAV ``i``'s linear policy as a row of :attr:`_lines` (after it learned)."""
@@ -1191,15 +1505,12 @@ class Simulation:
             windows if windows is not None else self.order_windows(arrival_s, distance_m, mass_kg)
         )
         self._ta[:, k] = ta
-        self._tb[:, k] = tb
-        self._tb_used.update((tb < np.inf).nonzero()[0].tolist())
+        self._tb.set_column(k, tb)
         self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
         closes = np.isfinite(tb) & self._wmask
         now = closes & (ta == -np.inf)
-        self._eb[:, k] = np.where(now, tb, -np.inf)
-        for i in now.nonzero()[0].tolist():
-            self._eb_used.add(i)
-            self._closers.add(i)
+        self._eb.set_column(k, np.where(now, tb, -np.inf))
+        self._closers.update(now.nonzero()[0].tolist())
         for i in (closes & (ta > -np.inf) & (tb >= ta)).nonzero()[0].tolist():
             self._closing.setdefault(i, []).append((k, float(ta[i]), float(tb[i])))
         for i in self._wait:

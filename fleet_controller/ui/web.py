@@ -26,6 +26,16 @@ A frame is a plain JSON object (``GET /frame.json`` returns the current one)::
 Every field of a UAV but ``id`` and ``state`` may be ``null``: a source that only hears
 the bus (``UavStatus``: state, SoC) and has no position yet still gives a valid frame.
 
+With several FCs (``fleet run --fcs N``: :meth:`LiveSource.attach_fc`, or a region's
+record in :class:`ReplaySource`) UAV and order ids repeat from FC to FC: each UAV and
+customer has ``"fc"`` first (``id`` and ``uav`` are numbers at that FC), ``queue`` holds
+``[fc, order_id]`` pairs, track keys are ``"fc:uav"``, ``fcs`` lists the FCs in order,
+``counters`` are summed over them, and ``fc_stats`` gives each FC's own::
+
+    "fc_stats": [{"fc": 0, "lat": ..., "lon": ..., "uavs": 5, "t_s": 1790.2,
+                  "states": {"wait": 3, "prepare": 0, "deliver": 1, "return": 1, "lost": 0},
+                  "counters": {"orders": 7, "delivered": 6, ...}}, ...]
+
 Sources (anything with ``kind``, ``frame()``, ``tracks``, ``config()``):
 
 - :class:`LiveSource` reads a running :class:`~fleet_controller.runtime.live.LiveRun` in
@@ -64,11 +74,12 @@ from fleet_controller.core.geo import destination
 from fleet_controller.experiments.run_report import (
     RunRecord,
 )
+from fleet_controller.ui.fcs import fc_home, region_counters, state_counts
 from fleet_controller.ui.tracks import TRACK_TOL_M as TRACK_TOL_M  # re-exported
 from fleet_controller.ui.tracks import Tracks
 
 if TYPE_CHECKING:
-    from fleet_controller.runtime.live import LiveRun
+    from fleet_controller.runtime.live import LiveConfig, LiveRun
 
 __all__ = [
     "FRAME_HZ",
@@ -168,7 +179,9 @@ class LiveSource:
     """Frames of a running ``fleet run``, read from memory.
 
     Create it before the run and :meth:`attach` the run from ``run_live(on_start=...)``;
-    until then the frames say the run is starting.
+    until then the frames say the run is starting. With several FCs
+    (``fleet run --fcs N``), :meth:`attach_fc` each FC's run as it opens instead: the
+    frames then show every FC and every UAV of every FC (:meth:`frame`).
     """
 
     kind = "live"
@@ -179,17 +192,40 @@ class LiveSource:
         self.tracks = Tracks()
         self.finished = False
         self._tasks: list[asyncio.Task[None]] = []
+        #: several FCs: each FC's run by FC index, and the region's configuration
+        self.fc_runs: dict[int, LiveRun] = {}
+        self.region: LiveConfig | None = None
 
     def attach(self, run: LiveRun) -> None:
         """Start following ``run`` (inside the event loop)."""
         self.run = run
         self._tasks = self.tracks.follow(run, "web_track")
 
+    def attach_fc(self, j: int, run: LiveRun, region: LiveConfig) -> None:
+        """Start following FC ``j`` of the region ``region`` (inside the event loop)."""
+        if self.run is not None:
+            raise ValueError("attach_fc: this view already follows one FC's run")
+        self.region = region
+        self.fc_runs[j] = run
+        self._tasks += self.tracks.follow(run, "web_track", fc=j)
+
     async def close(self) -> None:
         """Stop following the vehicles; the newest points become final."""
         await self.tracks.stop(self._tasks)
 
     def config(self) -> dict[str, Any]:
+        if self.region is not None:
+            sim = self.region.sim
+            return {
+                "kind": self.kind,
+                "title": self.title,
+                "uavs": sim.uavs * sim.n_fcs,
+                "horizon_s": self.region.horizon_s,
+                "speedup": self.region.speedup,
+                "strategy": sim.strategy,
+                "fcs": sim.n_fcs,
+                "uavs_per_fc": sim.uavs,
+            }
         run = self.run
         cfg = None if run is None else run.config
         return {
@@ -202,6 +238,8 @@ class LiveSource:
         }
 
     def frame(self) -> dict[str, Any]:
+        if self.region is not None:
+            return self._region_frame()
         run = self.run
         if run is None or run.fc is None or run.clock is None:
             return {"kind": self.kind, "starting": True, "finished": False, "uavs": []}
@@ -209,53 +247,8 @@ class LiveSource:
         fc = run.fc
         now = min(run.sim_time_s(), cfg.horizon_s)
         homes = [s.vehicle.home for s in run.agents]
-        uavs = [] if run.agents else _uavs_seen_by_fc(run)
-        for s in run.agents:
-            v = s.vehicle
-            p = v.position
-            st = v.status
-            uavs.append(
-                {
-                    "id": s.uav_id,
-                    "sysid": getattr(v, "sysid", None),
-                    "state": s.agent.state.value,
-                    "soc": _r(s.soc(), 1),
-                    "order": s.current_order,
-                    "lat": None if p is None else round(p.lat_deg, 7),
-                    "lon": None if p is None else round(p.lon_deg, 7),
-                    "alt": None if p is None else _r(p.relative_alt_m, 1),
-                    "mode": st.mode,
-                    "armed": st.armed,
-                    "link": st.connected,
-                    "reason": s.last_reason,
-                }
-            )
-        customers = []
-        home0 = homes[0] if homes else None
-        queue_ids = fc.fc.queue.ids()
-        in_queue = set(queue_ids[:MAX_CUSTOMERS])
-        for oid, rec in fc.fc.records.items():
-            if rec.status == "delivered" or home0 is None:
-                continue
-            if rec.status == "queued" and oid not in in_queue:
-                continue
-            home = (
-                homes[rec.uav_id] if rec.uav_id is not None and rec.uav_id < len(homes) else home0
-            )
-            o = rec.order
-            lat, lon = destination(home, o.bearing_deg, o.distance_m)
-            customers.append(
-                {
-                    "id": oid,
-                    "lat": round(lat, 7),
-                    "lon": round(lon, 7),
-                    "status": rec.status,
-                    "uav": rec.uav_id,
-                    "distance_m": round(o.distance_m, 1),
-                    "mass_kg": round(o.mass_kg, 3),
-                    "attempts": rec.attempts,
-                }
-            )
+        uavs = _uav_rows(run) if run.agents else _uavs_seen_by_fc(run)
+        customers = _customer_rows(run)
         fcs = sorted({(round(h[0], 7), round(h[1], 7)) for h in homes})
         return {
             "kind": self.kind,
@@ -267,9 +260,137 @@ class LiveSource:
             "fcs": [list(f) for f in fcs],
             "uavs": uavs,
             "customers": customers,
-            "queue": queue_ids[:QUEUE_SHOWN],
+            "queue": fc.fc.queue.ids()[:QUEUE_SHOWN],
             "counters": fleet_counters(run),
         }
+
+    def _region_frame(self) -> dict[str, Any]:
+        """Several FCs: the one-FC frame's fields over every FC, each UAV and customer
+        with its ``fc``, ``queue`` as ``[fc, order_id]`` (oldest first over every FC),
+        ``fcs`` in FC order and ``fc_stats``: each FC's position, fleet size, UAVs per
+        state and counters. ``counters`` are the FCs' summed."""
+        region = self.region
+        assert region is not None
+        runs = [
+            (j, r)
+            for j, r in sorted(self.fc_runs.items())
+            if r.fc is not None and r.clock is not None
+        ]
+        if not runs:
+            return {"kind": self.kind, "starting": True, "finished": False, "uavs": []}
+        horizon = region.horizon_s
+        # each FC has its own operation period: the view is as far as the last one
+        now = min(min(r.sim_time_s() for _, r in runs), horizon)
+        uavs: list[dict[str, Any]] = []
+        customers: list[dict[str, Any]] = []
+        queued: list[tuple[float, int, int]] = []
+        fcs: list[list[float] | None] = []
+        stats: list[dict[str, Any]] = []
+        # the queued customers drawn are shared out: a frame stays the size of one FC's
+        per_fc = max(MAX_CUSTOMERS // region.sim.n_fcs, 10)
+        for j, run in runs:
+            assert run.fc is not None
+            uavs += _uav_rows(run, fc=j)
+            customers += _customer_rows(run, fc=j, max_queued=per_fc)
+            records = run.fc.fc.records
+            ids = run.fc.fc.queue.ids()
+            queued += [(records[oid].order.arrival_s, j, oid) for oid in ids[:QUEUE_SHOWN]]
+            home = fc_home(run)
+            pos = None if home is None else [round(home[0], 7), round(home[1], 7)]
+            fcs.append(pos)
+            counters = fleet_counters(run)
+            stats.append(
+                {
+                    "fc": j,
+                    "lat": None if pos is None else pos[0],
+                    "lon": None if pos is None else pos[1],
+                    "uavs": len(run.agents),
+                    "t_s": round(min(run.sim_time_s(), horizon), 1),
+                    "states": state_counts(run),
+                    "counters": counters,
+                }
+            )
+        queued.sort()
+        return {
+            "kind": self.kind,
+            "t_s": round(now, 1),
+            "horizon_s": horizon,
+            "speedup": region.speedup,
+            "eta_s": round(max(horizon - now, 0.0) / region.speedup, 1),
+            "finished": self.finished,
+            "fcs": [f for f in fcs if f is not None],
+            "fc_stats": stats,
+            "uavs": uavs,
+            "customers": customers,
+            "queue": [[j, oid] for _, j, oid in queued[:QUEUE_SHOWN]],
+            "counters": region_counters(s["counters"] for s in stats),
+        }
+
+
+def _uav_rows(run: LiveRun, *, fc: int | None = None) -> list[dict[str, Any]]:
+    """Each agent's UAV as a frame shows it (with ``fc`` first when one of several)."""
+    rows = []
+    for s in run.agents:
+        v = s.vehicle
+        p = v.position
+        st = v.status
+        row: dict[str, Any] = {} if fc is None else {"fc": fc}
+        row.update(
+            {
+                "id": s.uav_id,
+                "sysid": getattr(v, "sysid", None),
+                "state": s.agent.state.value,
+                "soc": _r(s.soc(), 1),
+                "order": s.current_order,
+                "lat": None if p is None else round(p.lat_deg, 7),
+                "lon": None if p is None else round(p.lon_deg, 7),
+                "alt": None if p is None else _r(p.relative_alt_m, 1),
+                "mode": st.mode,
+                "armed": st.armed,
+                "link": st.connected,
+                "reason": s.last_reason,
+            }
+        )
+        rows.append(row)
+    return rows
+
+
+def _customer_rows(
+    run: LiveRun, *, fc: int | None = None, max_queued: int = MAX_CUSTOMERS
+) -> list[dict[str, Any]]:
+    """The customers of ``run``'s orders that are not delivered (at most ``max_queued``
+    queued ones), placed around the home of the UAV that flies each (with ``fc`` first
+    when one of several)."""
+    assert run.fc is not None
+    homes = [s.vehicle.home for s in run.agents]
+    if not homes:
+        return []
+    home0 = homes[0]
+    in_queue = set(run.fc.fc.queue.ids()[:max_queued])
+    customers = []
+    for oid, rec in run.fc.fc.records.items():
+        if rec.status == "delivered":
+            continue
+        if rec.status == "queued" and oid not in in_queue:
+            continue
+        home = homes[rec.uav_id] if rec.uav_id is not None and rec.uav_id < len(homes) else home0
+        o = rec.order
+        lat, lon = destination(home, o.bearing_deg, o.distance_m)
+        row: dict[str, Any] = {} if fc is None else {"fc": fc}
+        row.update(
+            {
+                "id": oid,
+                "lat": round(lat, 7),
+                "lon": round(lon, 7),
+                "status": rec.status,
+                "uav": rec.uav_id,
+                "distance_m": round(o.distance_m, 1),
+                "mass_kg": round(o.mass_kg, 3),
+                "attempts": rec.attempts,
+            }
+        )
+        customers.append(row)
+    return customers
 
 
 def _uavs_seen_by_fc(run: LiveRun) -> list[dict[str, Any]]:
@@ -431,6 +552,11 @@ class ReplaySource:
     speed : float, default 10
         Playback speed relative to the recording (wall time of the tlog; sim time of a
         record without a tlog divided by its speedup); ``math.inf``: show the end at once.
+
+    A record of several FCs (``fleet run --fcs N --record``) plays as the live view of
+    several FCs shows them: every UAV and order with its ``fc``, each FC's counters in
+    ``fc_stats``, customers around their own FC. It plays without a tlog (each FC has
+    its own, and sysids repeat from FC to FC).
     """
 
     kind = "replay"
@@ -491,6 +617,22 @@ class ReplaySource:
         self._counts = dict.fromkeys(("orders", "delivered", "aborted", "lost"), 0)
         self._t0_wall: float | None = None
         self.finished = False
+        # several FCs: each FC's home and counters, and each UAV's (fc, uav at its FC)
+        self._fc_homes: dict[int, tuple[float, float]] = {}
+        self._fc_counts: dict[int, dict[str, int]] = {}
+        self._fc_of: dict[int, tuple[int, int]] = {}
+        for f in meta.get("fcs") or []:
+            j = int(f["fc"])
+            if f.get("home"):
+                self._fc_homes[j] = (float(f["home"][0]), float(f["home"][1]))
+            self._fc_counts[j] = dict.fromkeys(("orders", "delivered", "aborted", "lost"), 0)
+            first = int(f["first_uav_id"])
+            self._fc_of.update({first + i: (j, i) for i in range(int(f["uavs"]))})
+        if self._fc_counts and tlog is not None:
+            raise ValueError(
+                f"{str(record.path if record else '?')!r} records {len(self._fc_counts)} FCs: "
+                "replay it without a tlog (each FC has its own, NAME-fcJ.tlog)"
+            )
 
     def _last_event_s(self) -> float:
         rec = self.record
@@ -571,8 +713,9 @@ class ReplaySource:
         while self._ord_i < len(self._orders) and self._orders[self._ord_i]["t_s"] <= t_sim:
             o = self._orders[self._ord_i]
             self._ord_i += 1
-            self._counts["orders"] += 1
-            self._order_status[int(o["order_id"])] = {**o, "status": "queued", "uav": None}
+            self._count(o.get("fc"), "orders")
+            key = self._order_key(o.get("fc"), int(o["order_id"]))
+            self._order_status[key] = {**o, "status": "queued", "uav": None}
         while self._ev_i < len(self._events) and self._events[self._ev_i]["t_s"] <= t_sim:
             e = self._events[self._ev_i]
             self._ev_i += 1
@@ -580,6 +723,8 @@ class ReplaySource:
             st = self._uav_state.setdefault(uid, {"state": "wait", "order": None, "soc": None})
             if e.get("soc_percent") is not None:
                 st["soc"] = e["soc_percent"]
+            if oid is not None:
+                oid = self._order_key(e.get("fc"), int(oid))
             order = self._order_status.get(oid) if oid is not None else None
             if name == "award":
                 st["order"] = oid
@@ -589,7 +734,7 @@ class ReplaySource:
                 st["state"] = "deliver"
             elif name in ("delivered", "aborted"):
                 st["state"] = "return"
-                self._counts[name] += 1
+                self._count(e.get("fc"), name)
                 if order is not None and name == "delivered":
                     order["status"] = "delivered"
             elif name == "landed":
@@ -600,9 +745,75 @@ class ReplaySource:
                     st.update(state="wait", order=None)
             elif name == "lost":
                 st.update(state="lost", order=None)
-                self._counts["lost"] += 1
+                self._count(e.get("fc"), "lost")
                 if order is not None:
                     order.update(status="queued", uav=None)
+
+    def _order_key(self, fc: Any, order_id: int) -> Any:
+        """An order's key: its id, or with several FCs ``(fc, order_id)``."""
+        return (int(fc), order_id) if self._fc_counts and fc is not None else order_id
+
+    def _count(self, fc: Any, name: str) -> None:
+        self._counts[name] += 1
+        if fc is not None and int(fc) in self._fc_counts:
+            self._fc_counts[int(fc)][name] += 1
+
+    def _region_rows(
+        self, uavs: list[dict[str, Any]], customers: list[dict[str, Any]], done: bool
+    ) -> dict[str, Any]:
+        """Several FCs: UAVs as ``(fc, id)``, customers with their FC, ``fc_stats`` (at
+        the end each FC's counters are the record's own, as the totals are)."""
+        summary = self.record.summary if self.record is not None else None
+        final = {
+            int(f["fc"]): f
+            for f in ((summary or {}).get("fcs") or [])
+            if done and isinstance(f, dict) and isinstance(f.get("fc"), int)
+        }
+        for u in uavs:
+            at = self._fc_of.get(int(u["id"]))
+            if at is not None:
+                u["fc"], u["id"] = at
+        for c in customers:
+            at = self._fc_of.get(int(c["uav"])) if c.get("uav") is not None else None
+            if at is not None:
+                c["uav"] = at[1]
+        stats = []
+        for j, counts in sorted(self._fc_counts.items()):
+            mine = [u for u in uavs if u.get("fc") == j]
+            states: dict[str, int] = {}
+            for u in mine:
+                states[u["state"]] = states.get(u["state"], 0) + 1
+            home = self._fc_homes.get(j)
+            c: dict[str, int | None] = dict(counts)
+            c["pending"] = counts["orders"] - counts["delivered"]
+            for k in ("orders", "delivered", "aborted", "lost", "pending"):
+                if isinstance(final.get(j, {}).get(k), int):
+                    c[k] = final[j][k]
+            c["in_air"] = sum(1 for u in mine if u["state"] in ("deliver", "return", "flying"))
+            c["queued"] = sum(
+                1
+                for k, o in self._order_status.items()
+                if isinstance(k, tuple) and k[0] == j and o["status"] == "queued"
+            )
+            stats.append(
+                {
+                    "fc": j,
+                    "lat": None if home is None else round(home[0], 7),
+                    "lon": None if home is None else round(home[1], 7),
+                    "uavs": sum(1 for at in self._fc_of.values() if at[0] == j),
+                    "states": states,
+                    "counters": c,
+                }
+            )
+        return {
+            "fcs": [[s["lat"], s["lon"]] for s in stats if s["lat"] is not None],
+            "fc_stats": stats,
+            "uavs": sorted(uavs, key=lambda u: (u.get("fc", 0), u["id"])),
+            "customers": customers,
+            "queue": sorted(
+                list(k) for k, o in self._order_status.items() if o["status"] == "queued"
+            )[:QUEUE_SHOWN],
+        }
 
     def frame(self) -> dict[str, Any]:
         log_t = self.log_time()
@@ -631,10 +842,15 @@ class ReplaySource:
             for oid, o in self._order_status.items():
                 if o["status"] == "delivered" or len(customers) >= MAX_CUSTOMERS:
                     continue
-                lat, lon = destination(home, float(o["bearing_deg"]), float(o["distance_m"]))
+                fc = o.get("fc") if self._fc_counts else None
+                around = home
+                if fc is not None and int(fc) in self._fc_homes:
+                    around = (*self._fc_homes[int(fc)], 0.0)
+                lat, lon = destination(around, float(o["bearing_deg"]), float(o["distance_m"]))
                 customers.append(
                     {
-                        "id": oid,
+                        **({} if fc is None else {"fc": int(fc)}),
+                        "id": oid if fc is None else oid[1],
                         "lat": round(lat, 7),
                         "lon": round(lon, 7),
                         "status": o["status"],
@@ -644,6 +860,7 @@ class ReplaySource:
                     }
                 )
         counters = self._counters(uavs, done, have_events)
+        region = self._region_rows(uavs, customers, done) if self._fc_counts else {}
         return {
             "kind": self.kind,
             "t_s": round(t_sim, 1),
@@ -660,6 +877,7 @@ class ReplaySource:
                 :QUEUE_SHOWN
             ],
             "counters": counters,
+            **region,
         }
 
     def _counters(
