@@ -401,8 +401,9 @@ class FcService:
         self, arrival_s: float, distance_m: float, mass_kg: float, bearing_deg: float
     ) -> int:
         """Take an order routed here while running (``--routing auction``): it joins the
-        schedule and is revealed at the next slot, as a generated order is. Orders come
-        in arrival order. Returns its order id (its place in the schedule)."""
+        schedule and is revealed at the next slot, as a generated order is (at once once
+        the horizon is reached: an order that arrived before it is this FC's, pending).
+        Orders come in arrival order. Returns its order id (its place in the schedule)."""
         n = self.arrival.size
         if n and arrival_s < self.arrival[n - 1]:
             raise ValueError(
@@ -421,6 +422,8 @@ class FcService:
                 (self.bearing, bearing_deg),
             )
         )
+        if self.done.is_set():  # past the last slot: placed before the horizon, pending
+            self._reveal_arrivals(self.horizon_s)
         return self.arrival.size - 1
 
     def queued_orders(self) -> int:

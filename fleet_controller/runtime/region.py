@@ -184,6 +184,10 @@ class RegionRun:
                 if self.router.done() and not self.router.cancelled():
                     self.router.result()  # its error, if it failed
             await runs
+            if self.router is not None and not (stop is not None and stop.is_set()):
+                # the FCs reached the horizon: the orders before it that the router has
+                # not handed out yet (it ran late) are still placed, pending
+                await self.router
         finally:
             if not runs.done():
                 runs.cancel()
@@ -535,6 +539,8 @@ async def run_region_live(
 
 #: Wall seconds the router waits for an FC's offer in another process (then: no offer).
 OFFER_TIMEOUT_S = 2.0
+#: Wall seconds a process whose FCs reached the horizon waits for the router's last orders.
+ROUTER_END_WAIT_S = 10.0
 
 
 class _RemoteRouter:
@@ -635,6 +641,8 @@ class _RemoteRouter:
             self.inboxes[self.where[j]].put(("take", j, t, d, m, b))
 
         await _route(region, clock.since(self.epoch_s), decide, take)
+        for inbox in self.inboxes:  # every order before the horizon was handed out
+            inbox.put(("end",))
 
 
 def _get(q: Any, timeout_s: float) -> Any:
@@ -661,6 +669,7 @@ def _region_worker(
 
     async def main() -> None:
         stop = asyncio.Event()
+        routed = asyncio.Event()  # the parent's router handed out every order
         runs: dict[int, LiveRun] = {}
         epoch_at: asyncio.Future[float] = asyncio.get_running_loop().create_future()
 
@@ -687,6 +696,8 @@ def _region_worker(
                     fc = runs[j].fc
                     assert fc is not None
                     fc.take_order(t, d, m, b)
+                elif item[0] == "end":
+                    routed.set()
 
         async def epoch() -> float:
             results.put(("vehicles", fcs[0]))  # process k runs FCs k, k + P, ...
@@ -711,6 +722,10 @@ def _region_worker(
                 if inbox is not None:
                     results.put(("ready", fcs[0]))
                 await region.wait(stop)
+                if inbox is not None and not stop.is_set():
+                    # the orders the router still hands out before it ends (it ran late)
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(routed.wait(), ROUTER_END_WAIT_S)
         finally:
             for t in tasks:
                 t.cancel()
