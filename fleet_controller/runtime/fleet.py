@@ -61,6 +61,7 @@ __all__ = [
     "free_udp_base_port",
     "home_fields",
     "link_config",
+    "open_emulated_vehicles",
     "open_fleet",
     "reserve_udp_block",
     "vehicle_clock_rate",
@@ -460,6 +461,7 @@ async def _open_fleet(
                 drain_s=0.0 if ids else 0.5,
                 # on a shared bus: ids of its own, so that another FC there is noticed
                 first_task_id=random_first_task_id() if mqtt_url is not None else None,
+                delivery_radius_m=sim.delivery_radius_m,
             )
             if resumed:
                 log.warning("resumed %d orders at sim %.0f s", len(fc_core.records), clock.now())
@@ -602,6 +604,18 @@ def home_fields(home: tuple[float, ...] | None) -> dict[str, float]:
     if len(home) == 3:
         fields["home_alt_m"] = float(home[2])
     return fields
+
+
+async def open_emulated_vehicles(
+    stack: AsyncExitStack, config: LiveConfig, clock: ScaledClock | ClockView
+) -> tuple[list[Vehicle], Any]:
+    """The embedded emulator's vehicles for ``config`` on ``clock`` (entered on ``stack``
+    and ready) and the emulator: what :func:`open_fleet` opens itself without
+    ``vehicles``, for a caller that starts the controllers later on a clock of its own (a
+    region routed by auction, whose FCs start together)."""
+    run = LiveRun(config)
+    vehicles = await _open_vehicles(stack, config, fleet_soh(config.sim), run, clock)
+    return vehicles, run.emulator
 
 
 async def _open_vehicles(
