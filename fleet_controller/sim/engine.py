@@ -69,7 +69,13 @@ from fleet_controller.core.fc import FulfilmentCentre
 from fleet_controller.core.messages import Bid, BidKind
 from fleet_controller.core.metrics import n_weeks, summarize
 from fleet_controller.core.orders import Order
-from fleet_controller.core.policy import LinearSvmPolicy, ThresholdPolicy
+from fleet_controller.core.policy import (
+    SOC_WINDOW_EPS,
+    LinearSvmPolicy,
+    ThresholdPolicy,
+    soc_window_times,
+)
+from fleet_controller.core.region import earliest_starts, flight_out_s, offer_bound_s, offer_s
 from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedule, streams
 from fleet_controller.sim.artefacts import FleetPolicies
 
@@ -91,7 +97,7 @@ _P_WEEK = 2
 #: Safety margin (in % SoC) that widens each bid window before it is mapped to time, so
 #: that rounding can only make the fast path try a slot early (and be corrected by the
 #: agents' own answer), never skip a slot where a UAV would bid.
-_SOC_EPS = 1e-9
+_SOC_EPS = SOC_WINDOW_EPS
 
 #: The largest SoC a battery that is not full can show.
 _BELOW_FULL = math.nextafter(100.0, 0.0)
@@ -1416,15 +1422,9 @@ class Simulation:
         if any_bid:
             lo = np.where(self._reserves[idx] & (lo < 100.0), -np.inf, lo)
         lo, hi = self._obs_window_to_true(lo, hi)
-        s0 = self._soc0_arr[idx]
-        t0 = self._t0_arr[idx]
-        head = 100.0 - s0
-        lo_w, hi_w = lo - _SOC_EPS, hi + _SOC_EPS
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a_t = t0 + self._tau_c * np.log(head / (100.0 - lo_w))
-            b_t = t0 + self._tau_c * np.log(head / (100.0 - hi_w))
-        ta[idx] = np.where(lo_w <= s0, -np.inf, np.where(lo >= 100.0, np.inf, a_t))
-        tb[idx] = np.where(hi_w < s0, -np.inf, np.where(hi_w >= 100.0, np.inf, b_t))
+        ta[idx], tb[idx] = soc_window_times(
+            lo, hi, self._soc0_arr[idx], self._t0_arr[idx], self._tau_c, eps=_SOC_EPS
+        )
         return ta, tb
 
     def _check_arrival(self, t: float) -> None:
@@ -1452,12 +1452,10 @@ class Simulation:
             if self._reserves.any()
             else windows
         )
-        start = np.maximum(ta, t)
-        ok = start <= tb
-        if not ok.any():
-            return math.inf, windows
-        begin = max(float(start[ok].min()), t + len(self.fc.queue) * self._period)
-        return begin + self._out_s(distance_m), windows
+        starts = earliest_starts(t, ta, tb)
+        return offer_s(
+            t, starts, len(self.fc.queue), self._period, self._out_s(distance_m)
+        ), windows
 
     def offer_bound(self, t: float, distance_m: float) -> float:
         """A lower bound of :meth:`offer`'s value at ``t`` for an order ``distance_m`` away
@@ -1465,10 +1463,10 @@ class Simulation:
         whose bound is later than another's offer cannot win the order."""
         self._check_arrival(t)
         self.advance(t)
-        return t + len(self.fc.queue) * self._period + self._out_s(distance_m)
+        return offer_bound_s(t, len(self.fc.queue), self._period, self._out_s(distance_m))
 
     def _out_s(self, distance_m: float) -> float:
-        return max(float(distance_m) - self.cfg.delivery_radius_m, 0.0) / self.params.speed_m_s
+        return flight_out_s(distance_m, self.cfg.delivery_radius_m, self.params.speed_m_s)
 
     def feed(
         self,
