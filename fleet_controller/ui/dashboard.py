@@ -198,9 +198,19 @@ def fleet_counters(run: LiveRun) -> dict[str, int]:
 
 
 def _header(run: LiveRun, measured_speedup: float | None) -> Table:
-    cfg = run.config
-    now = run.sim_time_s()
-    c = fleet_counters(run)
+    c, whose = fleet_counters(run), f"{len(run.agents)} UAVs, {run.config.sim.strategy}"
+    return _head(run.config, run.sim_time_s(), c, measured_speedup, "fleet", whose)
+
+
+def _head(
+    cfg: Any,
+    now: float,
+    c: dict[str, int],
+    measured_speedup: float | None,
+    label: str,
+    whose: str,
+) -> Table:
+    """The two header rows: time and speed and ``label whose``, then the counters ``c``."""
     measured = "-" if measured_speedup is None else f"{measured_speedup:.0f}x"
     head = Table.grid(padding=(0, 3))
     for _ in range(4):
@@ -209,7 +219,7 @@ def _header(run: LiveRun, measured_speedup: float | None) -> Table:
         Text.assemble(("sim ", "dim"), (_hmm(now), "bold")),
         Text.assemble(("hours ", "dim"), f"{now / 3600:.2f} / {cfg.hours:g}"),
         Text.assemble(("speedup ", "dim"), f"{cfg.speedup:g}x set, {measured} measured"),
-        Text.assemble(("fleet ", "dim"), f"{len(run.agents)} UAVs, {cfg.sim.strategy}"),
+        Text.assemble((f"{label} ", "dim"), whose),
     )
     head.add_row(
         Text.assemble(("queue ", "dim"), (str(c["queued"]), "bold")),
@@ -255,31 +265,9 @@ def _region_header(fcs: list[tuple[int, LiveRun]], measured_speedup: float | Non
     cfg = fcs[0][1].config
     now = min(r.sim_time_s() for _, r in fcs)
     c = region_counters(fleet_counters(r) for _, r in fcs)
-    measured = "-" if measured_speedup is None else f"{measured_speedup:.0f}x"
     uavs = sum(len(r.agents) for _, r in fcs)
-    head = Table.grid(padding=(0, 3))
-    for _ in range(4):
-        head.add_column()
-    head.add_row(
-        Text.assemble(("sim ", "dim"), (_hmm(now), "bold")),
-        Text.assemble(("hours ", "dim"), f"{now / 3600:.2f} / {cfg.hours:g}"),
-        Text.assemble(("speedup ", "dim"), f"{cfg.speedup:g}x set, {measured} measured"),
-        Text.assemble(("region ", "dim"), f"{len(fcs)} FCs, {uavs} UAVs, {cfg.sim.strategy}"),
-    )
-    head.add_row(
-        Text.assemble(("queue ", "dim"), (str(c["queued"]), "bold")),
-        Text.assemble(("orders ", "dim"), str(c["orders"])),
-        Text.assemble(("delivered ", "dim"), (str(c["delivered"]), "bold green")),
-        Text.assemble(
-            ("aborted ", "dim"),
-            (str(c["aborted"]), "yellow" if c["aborted"] else ""),
-            ("  lost ", "dim"),
-            (str(c["lost"]), "bold red" if c["lost"] else ""),
-            ("  withdrawn ", "dim"),
-            (str(c["withdrawn"]), "red" if c["withdrawn"] else ""),
-        ),
-    )
-    return head
+    whose = f"{len(fcs)} FCs, {uavs} UAVs, {cfg.sim.strategy}"
+    return _head(cfg, now, c, measured_speedup, "region", whose)
 
 
 _FC_COLUMNS = (  # counter, column heading
