@@ -82,32 +82,9 @@ class GeoJsonExport:
             features.append(_point(lat, lon, kind="fc", uav_ids=uavs))
         for uid, points in sorted(self.tracks.points.items()):
             if len(points) >= 2:
-                coords = [[lon, lat] for lat, lon in points]
-                features.append(
-                    {
-                        "type": "Feature",
-                        "geometry": {"type": "LineString", "coordinates": coords},
-                        "properties": {"kind": "track", "uav_id": uid},
-                    }
-                )
-        fc = run.fc if run is not None else None
-        if fc is not None and agents:
-            home = agents[0].vehicle.home
-            for oid, rec in sorted(fc.fc.records.items()):
-                o = rec.order
-                lat, lon = destination(home, o.bearing_deg, o.distance_m)
-                features.append(
-                    _point(
-                        lat,
-                        lon,
-                        kind="customer",
-                        order_id=oid,
-                        status=rec.status.value,
-                        uav_id=rec.uav_id,
-                        mass_kg=round(o.mass_kg, 3),
-                        distance_m=round(o.distance_m, 1),
-                    )
-                )
+                features.append(_track(points, uav_id=uid))
+        if run is not None:
+            features.extend(_customers(run))
         return {"type": "FeatureCollection", "features": features}
 
     def _region_collection(self) -> dict[str, Any]:
@@ -118,37 +95,11 @@ class GeoJsonExport:
             if home is not None:
                 uavs = [s.uav_id for s in run.agents]
                 features.append(_point(home[0], home[1], kind="fc", fc=j, uav_ids=uavs))
-        for key, points in sorted(self.tracks.points.items()):
+        for (j, uid), points in sorted(self.tracks.points.items()):
             if len(points) >= 2:
-                j, uid = key
-                coords = [[lon, lat] for lat, lon in points]
-                features.append(
-                    {
-                        "type": "Feature",
-                        "geometry": {"type": "LineString", "coordinates": coords},
-                        "properties": {"kind": "track", "fc": j, "uav_id": uid},
-                    }
-                )
+                features.append(_track(points, fc=j, uav_id=uid))
         for j, run in runs:
-            if run.fc is None or not run.agents:
-                continue
-            home = run.agents[0].vehicle.home
-            for oid, rec in sorted(run.fc.fc.records.items()):
-                o = rec.order
-                lat, lon = destination(home, o.bearing_deg, o.distance_m)
-                features.append(
-                    _point(
-                        lat,
-                        lon,
-                        kind="customer",
-                        fc=j,
-                        order_id=oid,
-                        status=rec.status.value,
-                        uav_id=rec.uav_id,
-                        mass_kg=round(o.mass_kg, 3),
-                        distance_m=round(o.distance_m, 1),
-                    )
-                )
+            features.extend(_customers(run, fc=j))
         return {"type": "FeatureCollection", "features": features}
 
     async def close(self) -> None:
@@ -159,6 +110,40 @@ class GeoJsonExport:
             self._f.write("\n")
         finally:
             self._f.close()
+
+
+def _track(points: Any, **props: Any) -> dict[str, Any]:
+    coords = [[lon, lat] for lat, lon in points]
+    return {
+        "type": "Feature",
+        "geometry": {"type": "LineString", "coordinates": coords},
+        "properties": {"kind": "track", **props},
+    }
+
+
+def _customers(run: LiveRun, **props: Any) -> list[dict[str, Any]]:
+    """A point per order of ``run``'s FC at its customer (``props`` first in each)."""
+    if run.fc is None or not run.agents:
+        return []
+    home = run.agents[0].vehicle.home
+    out = []
+    for oid, rec in sorted(run.fc.fc.records.items()):
+        o = rec.order
+        lat, lon = destination(home, o.bearing_deg, o.distance_m)
+        out.append(
+            _point(
+                lat,
+                lon,
+                kind="customer",
+                **props,
+                order_id=oid,
+                status=rec.status.value,
+                uav_id=rec.uav_id,
+                mass_kg=round(o.mass_kg, 3),
+                distance_m=round(o.distance_m, 1),
+            )
+        )
+    return out
 
 
 def _point(lat: float, lon: float, **properties: Any) -> dict[str, Any]:
