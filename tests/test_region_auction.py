@@ -248,7 +248,7 @@ async def test_fleet_run_routes_each_order_by_auction_to_exactly_one_fc(tmp_path
     sim = SimConfig.from_mapping({**LOOP, "tau_min": 4.0, "seed": 3})
     hours = 0.75
     cfg = LiveConfig(
-        sim=sim, hours=hours, speedup=500.0, store_path=str(tmp_path / "orders.sqlite")
+        sim=sim, hours=hours, speedup=300.0, store_path=str(tmp_path / "orders.sqlite")
     )
     async with open_region(cfg) as region:
         shared = region.runs[0].clock
