@@ -116,10 +116,10 @@ async def test_twin_agreement_with_the_fast_simulator() -> None:
     seeds = (0, 1)
     cfgs = [SimConfig(uavs=6, tau_min=5.0, seed=s, xi=0.55, weeks=3.0 / 168) for s in seeds]
     sim_runs = [run_trial(cfg) for cfg in cfgs]
-    # both live runs side by side (each is a few % of a core at 300x; at 500x a slower or
-    # loaded machine answers late and the medians drift: 6.2 vs 20.9 min once)
+    # both live runs side by side (each is a few % of a core at 200x; at 300-500x a slower or
+    # loaded machine answers late and the medians drift: 6.2 vs 11.4-20.9 min)
     live_runs = await asyncio.wait_for(
-        asyncio.gather(*(run_live(LiveConfig(sim=c, hours=3.0, speedup=300)) for c in cfgs)), 180
+        asyncio.gather(*(run_live(LiveConfig(sim=c, hours=3.0, speedup=200)) for c in cfgs)), 240
     )
     for key in ("delivered", "aborted"):
         a = sum(r[key] for r in sim_runs)

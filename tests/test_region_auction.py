@@ -302,7 +302,7 @@ async def test_an_auction_in_the_loop_agrees_with_the_fast_simulator() -> None:
     sim_runs = [run_trial(c) for c in cfgs]
     live_runs = await asyncio.wait_for(
         asyncio.gather(
-            *(run_region_live(LiveConfig(sim=c, hours=hours, speedup=400.0)) for c in cfgs)
+            *(run_region_live(LiveConfig(sim=c, hours=hours, speedup=250.0)) for c in cfgs)
         ),
         120,
     )
@@ -328,7 +328,7 @@ async def test_an_auction_over_two_processes_routes_each_order_once(tmp_path) ->
 
     sim = SimConfig.from_mapping({**LOOP, "tau_min": 4.0, "seed": 3})
     hours = 0.5
-    cfg = LiveConfig(sim=sim, hours=hours, speedup=500.0, store_path=str(tmp_path / "o.sqlite"))
+    cfg = LiveConfig(sim=sim, hours=hours, speedup=300.0, store_path=str(tmp_path / "o.sqlite"))
     record = await asyncio.wait_for(run_region_live(cfg, processes=2), 90)
     drawn = region_orders(sim)
     n = int(np.count_nonzero(drawn.arrival_s < hours * 3600))
