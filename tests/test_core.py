@@ -142,6 +142,22 @@ def test_fc_advertises_only_with_uavs_present_and_resolves() -> None:
     assert fc.queue.ids() == [0, 1, 2] and fc.records[1].attempts == 1
 
 
+def test_an_order_that_leaves_the_queue_during_its_auction_goes_to_nobody() -> None:
+    """Its UAV, missing until then, reports it delivered while its bids come in (seen in
+    a split run under load, where resolve raised and stopped the FC): no award, and the
+    FC goes on with the next order."""
+    fc = FulfilmentCentre(WinnerRule.LEAST_CONFIDENT)
+    for k in range(2):
+        fc.add_order(Order(order_id=k, arrival_s=float(k), distance_m=2000.0, mass_kg=1.0))
+    t = fc.announce(0.0, uavs_at_fc=2)
+    fc.delivered(t.order_id, 1.0, 3)
+    assert t.order_id not in fc.queue
+    assert fc.resolve(t, [Bid(task_id=t.task_id, uav_id=4, value=0.3)]) is None
+    t2 = fc.announce(2.0, uavs_at_fc=2)
+    assert t2.order_id == 1
+    assert fc.resolve(t2, [Bid(task_id=t2.task_id, uav_id=4, value=0.3)]).order_id == 1
+
+
 def test_fc_slot_grid() -> None:
     fc = FulfilmentCentre(WinnerRule.HIGHEST, advert_period_s=2.0)
     assert fc.first_slot_at_or_after(0.0) == 0

@@ -186,7 +186,13 @@ class FulfilmentCentre:
         self._next_task_id += max(0, n)
 
     def resolve(self, task: TaskAnnouncement, bids: Sequence[Bid]) -> Award | None:
-        """Rules (ii)/(iii): pick the winner among ``bids`` for ``task``, update the queue."""
+        """Rules (ii)/(iii): pick the winner among ``bids`` for ``task``, update the queue.
+
+        An order that left the queue while its bids came in (its UAV, missing until then,
+        reported it delivered) goes to nobody: ``None``.
+        """
+        if task.order_id not in self.queue:
+            return None
         valid = [b for b in bids if b.task_id == task.task_id]
         winner = select_winner(valid, self.rule)
         if winner is None:
