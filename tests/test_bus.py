@@ -387,6 +387,38 @@ async def test_two_clients_with_one_client_id_are_told_another_has_it(
 
 @pytest.mark.asyncio
 @pytest.mark.network
+async def test_a_subscription_made_as_the_connection_drops_waits_for_the_next_one(
+    mqtt_broker: Broker,
+) -> None:
+    """A SUBSCRIBE on a connection the broker has just closed fails at once (paho: not
+    connected) before the bus has noticed the drop. The subscription then waits for the
+    next connection, which subscribes it, instead of trying the dead one again: that was a
+    loop that never yielded, and two ``fleet fc`` with one client id left one of them
+    spinning at 100 % CPU, never ready."""
+    async with MqttBus(mqtt_broker.url, backoff=Backoff(initial_s=0.05, max_s=0.2)) as bus:
+        dead = bus._client
+        assert dead is not None
+        calls = []
+
+        async def refused(*args: object, **kwargs: object) -> None:
+            calls.append(args)
+            if len(calls) > 100:  # the old loop: give up spinning, so that the test fails
+                return
+            raise aiomqtt.MqttCodeError(aiomqtt.client.mqtt.MQTT_ERR_NO_CONN, "not connected")
+
+        dead.subscribe = refused  # type: ignore[method-assign]
+        dead._client.disconnect()  # paho's: the bus notices in a moment
+        async with asyncio.timeout(_WAIT_S), bus.subscribe(OrderRequest) as sub:
+            assert bus._client is not dead and bus.stats.connects == 2
+            assert len(calls) == 1
+            async with MqttBus(mqtt_broker.url, client_id="sender") as other:
+                await other.publish(_orders(0, 1)[0])
+                got = await _take(sub, 1)
+    assert [m.request_id for m in got] == ["o0"]
+
+
+@pytest.mark.asyncio
+@pytest.mark.network
 @pytest.mark.parametrize("broker_restarts", [False, True], ids=["fc-restart", "both-restart"])
 async def test_persistent_session_gets_what_was_published_while_away(
     mqtt_broker: Broker, broker_restarts: bool

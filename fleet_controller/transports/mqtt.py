@@ -718,16 +718,44 @@ class MqttBus:
             return
         for f in filters:
             self._filter_refs[f] = self._filter_refs.get(f, 0) + 1
-        while True:
-            await self.wait_connected()
-            client = self._client
-            assert client is not None
-            try:
-                await client.subscribe([(f, self.qos) for f in filters])
-            except aiomqtt.MqttError:
-                # the connection dropped: the next one re-subscribes every live filter
-                continue
+        # From here on every new connection subscribes them before it counts as made.
+        client = self._client
+        if client is not None and await self._subscribe_on(client, filters):
             return
+        # Not connected, or that connection dropped or was replaced before its SUBACK:
+        # wait for the next one (it has subscribed them).
+        while self._client is None or self._client is client:
+            if self._failure is not None:
+                raise self._failure
+            if self._tg is None:
+                raise BusError(f"{self!r} is not open")
+            await self._changed.wait()
+
+    async def _subscribe_on(self, client: aiomqtt.Client, filters: tuple[str, ...]) -> bool:
+        """Subscribe ``filters`` on ``client``; False if that connection dropped, or was
+        replaced, first. (A SUBSCRIBE sent on a connection the broker has just closed gets
+        no SUBACK, and waiting for it while another client with this id keeps taking the
+        session over left ``fleet fc`` trying for ever, never ready.)"""
+        task = asyncio.ensure_future(client.subscribe([(f, self.qos) for f in filters]))
+        try:
+            while not task.done() and self._client is client:
+                changed = asyncio.ensure_future(self._changed.wait())
+                try:
+                    await asyncio.wait([task, changed], return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    changed.cancel()
+        finally:
+            if not task.done():
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+        if task.cancelled():
+            return False
+        exc = task.exception()
+        if exc is None:
+            return True
+        if isinstance(exc, aiomqtt.MqttError):
+            return False
+        raise exc
 
     async def _release(self, sub: MqttSubscription) -> None:
         if sub in self._subs:
