@@ -9,7 +9,7 @@ from contextlib import AsyncExitStack
 import pytest
 
 from fleet_controller.core.config import SimConfig
-from fleet_controller.runtime.clock import ClockView, ScaledClock, VirtualClock
+from fleet_controller.runtime.clock import ClockView, PacedClock, ScaledClock, VirtualClock
 from fleet_controller.runtime.live import LiveConfig, run_live
 from fleet_controller.sim import fleet_soh
 from fleet_controller.testing import FakeVehicle, check_clock
@@ -26,6 +26,8 @@ from fleet_controller.testing import FakeVehicle, check_clock
         lambda: VirtualClock(10.0, autojump_threshold_s=0.001),
         lambda: ScaledClock(200.0).since(-50.0),
         lambda: ScaledClock(3.0, offset_s=7.0).since(1e6).since(-2.5),
+        lambda: PacedClock(500.0),
+        lambda: PacedClock(20.0, max_jump_s=0.5).since(30.0),
     ],
     ids=[
         "scaled-1",
@@ -36,6 +38,8 @@ from fleet_controller.testing import FakeVehicle, check_clock
         "virtual-io",
         "view",
         "view-of-view",
+        "paced",
+        "paced-view",
     ],
 )
 def test_every_clock_passes_the_conformance_suite(make) -> None:
@@ -135,3 +139,53 @@ def test_a_fleet_flies_hours_on_the_virtual_clock_and_repeats_exactly() -> None:
         assert m["lost"] == 0 and m["delivered"] > 0
         assert m["sim_hours"] == pytest.approx(2.0, abs=0.01)
     assert runs[0] == runs[1]
+
+
+def test_a_paced_clock_does_not_count_the_wall_time_its_process_was_behind() -> None:
+    t = [0.0]
+    clock = PacedClock(100.0, max_jump_s=2.0, origin=0.0, time_fn=lambda: t[0])
+    assert clock.beat_wall_s == pytest.approx(0.01)  # half of 2 sim s at 100x
+    clock._pacing = True  # as pacing() does, beaten by hand here
+    readings = []
+    for gap in (0.01, 0.015, 0.5, 0.01, 3.0, 0.019):  # wall seconds between beats
+        seen = []
+        for part in (0.25, 0.5, 1.0):  # reads on the way to the beat: monotonic, capped
+            t[0] = clock._beat_w + gap * part
+            seen.append(clock.now())
+        assert seen == sorted(seen)
+        readings.append(seen[-1])
+        clock.beat()
+        assert clock.now() == readings[-1]  # a beat never moves the reading
+    # on-time beats count in full; the two late ones count 2 sim s each, no more
+    assert readings == pytest.approx([1.0, 2.5, 4.5, 5.5, 7.5, 9.4])
+    assert clock.held_s == pytest.approx(0.5 - 0.02 + 3.0 - 0.02)
+    assert clock.late_beats == 2
+    clock._pacing = False  # not pacing: a plain ScaledClock from here
+    t[0] += 1.0
+    assert clock.now() == pytest.approx(9.4 + 100.0)
+    assert clock.achieved_speedup == pytest.approx(100.0 * (t[0] - clock.held_s) / t[0])
+    for bad in (0, -1.0, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="max_jump_s"):
+            PacedClock(10.0, max_jump_s=bad)  # type: ignore[arg-type]
+
+
+def test_a_stalled_event_loop_moves_a_paced_clock_by_at_most_its_jump() -> None:
+    async def main() -> tuple[float, PacedClock]:
+        clock = PacedClock(1000.0, max_jump_s=2.0)
+        async with clock.pacing():
+            await asyncio.sleep(0.05)
+            before = clock.now()
+            time.sleep(0.3)  # the loop is blocked: 300 sim s at 1000x
+            during = clock.now() - before
+            await asyncio.sleep(0.05)
+            with pytest.raises(RuntimeError, match="already pacing"):
+                async with clock.pacing():
+                    pass
+        return during, clock
+
+    during, clock = asyncio.run(main())
+    assert 0.0 <= during <= 2.0 + 1e-9
+    assert clock.held_s >= 0.3 - 2 * clock.beat_wall_s
+    later = clock.now()
+    time.sleep(0.01)
+    assert clock.now() - later >= 10.0  # no longer pacing: the wall clock at 1000x

@@ -318,6 +318,8 @@ def print_result(metrics: dict[str, Any], *, as_json: bool, airborne_exit: bool 
             extra.append(("late advertisement slots", str(metrics["late_slots"])))
         if "rejected_orders" in metrics:
             extra.append(("rejected orders", str(metrics["rejected_orders"])))
+        if metrics.get("clock_held_s"):
+            extra.append(("clock held back (wall s)", f"{float(metrics['clock_held_s']):.1f}"))
         if "withdrawn" in metrics:
             w = metrics["withdrawn"] or []
             uavs = sorted({int(x[1]) for x in w})

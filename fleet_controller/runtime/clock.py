@@ -8,6 +8,13 @@ Implementations (each passes :func:`fleet_controller.testing.check_clock`):
   boot, and the controller on :meth:`ScaledClock.since` of it: the same clock, read from
   the instant the fleet was ready (as a real autopilot's boot time differs from a ground
   station's), so vehicles and controller never drift apart.
+- :class:`PacedClock`: a ScaledClock that does not count the wall time its process was
+  behind (descheduled, or its event loop backlogged): sim time never jumps by more than
+  ``max_jump_s`` past the last beat of its pacer, so vehicles and controller in one
+  process see the same sim-time gaps on a loaded machine as on an idle one, and the run
+  takes longer instead. ArduPilot's and PX4's lockstep SITL do the same: a requested
+  speedup the machine cannot give is not given. ``fleet run`` with the embedded emulator
+  runs on one, and says when it fell behind.
 - :class:`VirtualClock`: for tests, like trio's ``MockClock`` with autojump: an event loop
   whose time is virtual and jumps straight to the next timer whenever every task is
   waiting, so an hour of sim time with in-memory vehicles and bus runs in milliseconds,
@@ -23,15 +30,19 @@ into sim time and back).
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
 import math
 import selectors
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import AsyncIterator, Callable, Coroutine
 from typing import Any, Protocol, TypeVar
 
-__all__ = ["Clock", "ClockView", "ScaledClock", "VirtualClock"]
+__all__ = ["Clock", "ClockView", "PacedClock", "ScaledClock", "VirtualClock"]
 
 T = TypeVar("T")
+
+log = logging.getLogger("fleet_controller.runtime")
 
 
 class Clock(Protocol):
@@ -174,6 +185,121 @@ class ClockView:
     async def sleep_until(self, t_s: float) -> None:
         """Sleep until this view's sim time ``t_s``."""
         await self.base.sleep_until(t_s + self.epoch_s)
+
+
+class PacedClock(ScaledClock):
+    """A :class:`ScaledClock` that holds sim time back while its process is behind.
+
+    While :meth:`pacing` runs, a pacer task beats every ``max_jump_s / 2`` sim seconds
+    (of wall time at ``speedup``), and ``now()`` never runs more than ``max_jump_s`` sim
+    seconds past the last beat. When the pacer is late (the process was descheduled, or
+    the event loop had a backlog of callbacks, or a long synchronous step ran), the wall
+    time beyond that is not counted (:attr:`held_s`): the speedup the machine could not
+    give is not given, instead of every task seeing sim time jump. Readings stay
+    monotonic and continuous. Outside :meth:`pacing` it is a plain ScaledClock.
+
+    For one process only: clocks shared across processes must not hold back alone.
+
+    Parameters
+    ----------
+    speedup : float
+        Requested sim seconds per wall second (> 0).
+    max_jump_s : float, default 2
+        The most sim time that passes with the process behind (> 0). The pacer's period
+        is half of it in wall time (at least 1 ms).
+    origin, offset_s, time_fn
+        As for :class:`ScaledClock`.
+    """
+
+    def __init__(
+        self,
+        speedup: float = 1.0,
+        *,
+        max_jump_s: float = 2.0,
+        origin: float | None = None,
+        offset_s: float = 0.0,
+        time_fn: Callable[[], float] = time.monotonic,
+    ) -> None:
+        super().__init__(speedup, origin=origin, offset_s=offset_s, time_fn=time_fn)
+        if isinstance(max_jump_s, bool) or not isinstance(max_jump_s, int | float):
+            raise ValueError(f"max_jump_s must be a finite number > 0, got {max_jump_s!r}")
+        if not (math.isfinite(max_jump_s) and max_jump_s > 0):
+            raise ValueError(f"max_jump_s must be a finite number > 0, got {max_jump_s!r}")
+        self.max_jump_s = float(max_jump_s)
+        #: Wall seconds between beats, and the most wall time one gap counts for.
+        self.beat_wall_s = max(0.001, self.max_jump_s / self.speedup / 2.0)
+        self._cap_wall_s = 2.0 * self.beat_wall_s
+        #: Wall seconds not counted because the process was behind.
+        self.held_s = 0.0
+        #: How many beats found the process behind.
+        self.late_beats = 0
+        self._beat_w = self.origin  # wall time of the last beat
+        self._beat_sim = 0.0  # sim time (less offset_s) at the last beat
+        self._pacing = False
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(speedup={self.speedup:g}, now={self.now():.1f}, "
+            f"held_s={self.held_s:.3f})"
+        )
+
+    def _since_beat(self, w: float) -> float:
+        gap = w - self._beat_w
+        if self._pacing and gap > self._cap_wall_s:
+            gap = self._cap_wall_s
+        return gap * self.speedup
+
+    def now(self) -> float:
+        """Sim seconds: at most ``max_jump_s`` past the last beat while pacing."""
+        return self._beat_sim + self._since_beat(self.time_fn()) + self.offset_s
+
+    def beat(self) -> None:
+        """The pacer's beat: wall time past the cap since the last beat is not counted."""
+        w = self.time_fn()
+        gap = w - self._beat_w
+        if self._pacing and gap > self._cap_wall_s:
+            self.held_s += gap - self._cap_wall_s
+            self.late_beats += 1
+        self._beat_sim += self._since_beat(w)
+        self._beat_w = w
+
+    @property
+    def achieved_speedup(self) -> float:
+        """Sim seconds per wall second since ``origin`` (``speedup`` if none passed)."""
+        wall = self.time_fn() - self.origin
+        return self.speedup if wall <= 0 else self.speedup * (wall - self.held_s) / wall
+
+    @contextlib.asynccontextmanager
+    async def pacing(self) -> AsyncIterator[PacedClock]:
+        """Run the pacer in the current event loop for the duration of the block."""
+        if self._pacing:
+            raise RuntimeError(f"{self!r} is already pacing")
+        self.beat()
+        self._pacing = True
+        start_w, start_held = self.time_fn(), self.held_s
+
+        async def pace() -> None:
+            while True:
+                await asyncio.sleep(self.beat_wall_s)
+                self.beat()
+
+        task = asyncio.get_running_loop().create_task(pace(), name="clock pacer")
+        try:
+            yield self
+        finally:
+            task.cancel()  # not awaited: the block may be on its way out of a cancellation
+            self.beat()
+            self._pacing = False
+            wall, held = self.time_fn() - start_w, self.held_s - start_held
+            if wall > 0 and held > 0.05 * wall:
+                log.warning(
+                    "the process fell behind: sim time ran at %.0fx, not the %gx asked for "
+                    "(held back %.1f s of %.1f s); a lower --speedup keeps up",
+                    self.speedup * (wall - held) / wall,
+                    self.speedup,
+                    held,
+                    wall,
+                )
 
 
 class _AutojumpSelector(selectors.DefaultSelector):

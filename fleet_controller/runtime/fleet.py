@@ -44,7 +44,7 @@ from fleet_controller.core.scenario import build_agents, fleet_soh, order_schedu
 from fleet_controller.core.validation import check_number
 from fleet_controller.core.vehicle import FLIGHT_RATES_HZ, Vehicle
 from fleet_controller.runtime.agent_service import AgentService
-from fleet_controller.runtime.clock import ClockView, ScaledClock
+from fleet_controller.runtime.clock import ClockView, PacedClock, ScaledClock
 from fleet_controller.runtime.fc_service import FcService, random_first_task_id
 from fleet_controller.transports.broker import agent_username, fc_username
 from fleet_controller.transports.bus import Bus, InProcessBus
@@ -415,7 +415,10 @@ async def _open_fleet(
                 every = await _open_vehicles(stack, config, soh, run, None)
                 vehicles = [every[i] for i in ids]
             else:  # the embedded emulator: vehicles and controller on one clock
-                base = clock or ScaledClock(config.speedup)
+                if clock is None:  # all here: sim time holds back while the process is behind
+                    clock = PacedClock(config.speedup)
+                    await stack.enter_async_context(clock.pacing())
+                base = clock
                 every = await _open_vehicles(stack, config, soh, run, base)
                 vehicles = [every[i] for i in ids]
                 # The controller's sim time starts when the vehicles are ready (they booted
@@ -742,6 +745,13 @@ async def bring_home(run: LiveRun) -> None:
 # -- metrics ----------------------------------------------------------------------------
 
 
+def clock_held_s(clock: object) -> float:
+    """Wall seconds a :class:`PacedClock` (or the one under a view) held sim time back
+    because the process was behind; 0 for other clocks."""
+    base = getattr(clock, "base", clock)
+    return round(float(base.held_s), 3) if isinstance(base, PacedClock) else 0.0
+
+
 def fleet_metrics(run: LiveRun) -> dict[str, Any]:
     """The run's ``--json`` record: the keys of ``fleet sim --json`` and the run's own.
 
@@ -802,6 +812,7 @@ def fleet_metrics(run: LiveRun) -> dict[str, Any]:
         m["reclaimed"] = fc.stats.reclaimed
     m["withdrawn"] = [list(w) for w in fc.stats.withdrawn]
     m["late_slots"] = fc.stats.late_slots
+    m["clock_held_s"] = clock_held_s(run.clock)
     m["rejected_orders"] = fc.stats.rejected_orders
     m["missing"] = sorted(fc.missing)
     m["dropped"] = dict(sorted(fc.stats.dropped.items()))

@@ -54,7 +54,7 @@ from fleet_controller.core.region import (
     offer_bound_s,
     region_orders,
 )
-from fleet_controller.runtime.clock import ScaledClock
+from fleet_controller.runtime.clock import PacedClock, ScaledClock
 from fleet_controller.runtime.fc_service import FcService
 from fleet_controller.runtime.fleet import (
     LiveConfig,
@@ -238,7 +238,9 @@ async def open_region(
                 "fleet fc --fc-index J for each)"
             )
     orders = region_orders(config.sim)
-    region = RegionRun(config, orders, clock=clock or ScaledClock(config.speedup))
+    # all here: one paced clock that holds sim time back while the process is behind
+    paced = PacedClock(config.speedup) if clock is None else None
+    region = RegionRun(config, orders, clock=clock or paced)
     cells = cell_live_configs(config)
     wanted = list(range(len(cells)) if fcs is None else fcs)
     auction = config.sim.routing == "auction" and len(cells) > 1
@@ -246,6 +248,8 @@ async def open_region(
     if auction and not routed_here and epoch is None:
         raise ConfigError(_AUCTION_HERE)
     async with AsyncExitStack() as stack:
+        if paced is not None:
+            await stack.enter_async_context(paced.pacing())
         if not auction:
             for j in wanted:
                 run = await stack.enter_async_context(
@@ -433,6 +437,8 @@ def merge_outcomes(
     )
     for key in ("late_slots", "rejected_orders"):
         record[key] = sum(int(c[key]) for c in cells)
+    # one clock in a process: the most any FC's process was held back
+    record["clock_held_s"] = max(float(c.get("clock_held_s", 0.0)) for c in cells)
     for key in ("airborne_at_end", "missing"):
         record[key] = [[j, u] for j, c in enumerate(cells) for u in c[key]]
     record["withdrawn"] = [[*w, j] for j, c in enumerate(cells) for w in c["withdrawn"]]
