@@ -8,7 +8,6 @@ import http.server
 import json
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -20,6 +19,8 @@ from typing import Any
 import pytest
 
 aiohttp = pytest.importorskip("aiohttp")
+
+from web_tools import FleetProc  # noqa: E402
 
 from fleet_controller.core.config import SimConfig  # noqa: E402
 from fleet_controller.core.geo import destination, ground_distance_m  # noqa: E402
@@ -407,40 +408,6 @@ def test_replay_needs_something_to_play() -> None:
 # -- the real thing in a real browser -------------------------------------------------------
 
 
-class _Proc:
-    """A ``fleet`` sub-process whose stderr is read in the background."""
-
-    def __init__(self, argv: list[str]) -> None:
-        self.proc = subprocess.Popen(
-            argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        self.err: list[str] = []
-        self.url: str | None = None
-        self._seen = threading.Event()
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.err.append(line)
-            if "web view at " in line and self.url is None:
-                self.url = line.split("web view at ", 1)[1].strip()
-                self._seen.set()
-
-    def wait_url(self, timeout_s: float = 60.0) -> str:
-        if not self._seen.wait(timeout_s):
-            self.proc.kill()
-            raise AssertionError("no web view URL on stderr: " + "".join(self.err)[-2000:])
-        assert self.url is not None
-        return self.url
-
-    def finish(self, timeout_s: float = 180.0) -> tuple[int, str, str]:
-        out, _ = self.proc.communicate(timeout=timeout_s)
-        self._t.join(5)
-        return self.proc.returncode, out, "".join(self.err)
-
-
 def _turns(track: list[list[float]], home: list[float]) -> list[list[float]]:
     """The points of a track farthest from home on each flight (> 300 m out)."""
     d = [ground_distance_m(home[0], home[1], lat, lon) for lat, lon in track]
@@ -456,7 +423,7 @@ def live_session(browser, tmp_path_factory) -> SimpleNamespace:
     """A short ``fleet run --web`` watched from start to end in Chromium."""
     d = tmp_path_factory.mktemp("web")
     t0 = time.monotonic()
-    p = _Proc(
+    p = FleetProc(
         [
             *FLEET, "run", "--vehicles", "4", "--hours", "1.5", "--speedup", "400",
             "--tau", "4", "--seed", "3", "--web", "127.0.0.1:0", "--json",
@@ -553,7 +520,9 @@ def test_the_live_page_shows_every_uav_moving_and_the_final_counters(live_sessio
 @pytest.mark.slow
 def test_replay_of_the_same_run_shows_the_same_tracks(live_session, browser) -> None:
     s = live_session
-    p = _Proc([*FLEET, "replay", str(s.dir / "run.tlog"), str(s.dir / "run.jsonl"), "--speed", "4"])
+    p = FleetProc(
+        [*FLEET, "replay", str(s.dir / "run.tlog"), str(s.dir / "run.jsonl"), "--speed", "4"]
+    )
     url = p.wait_url()
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     try:
@@ -620,7 +589,9 @@ def test_a_tile_url_makes_the_page_draw_tiles(browser, tmp_path) -> None:
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Tiles)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     tiles = f"http://127.0.0.1:{server.server_address[1]}/t/{{z}}/{{x}}/{{y}}.png"
-    p = _Proc([*FLEET, "replay", str(_record(tmp_path)), "--speed", "max", "--web-tiles", tiles])
+    p = FleetProc(
+        [*FLEET, "replay", str(_record(tmp_path)), "--speed", "max", "--web-tiles", tiles]
+    )
     try:
         url = p.wait_url(30)
         page = browser.new_page()

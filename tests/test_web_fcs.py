@@ -18,6 +18,8 @@ import pytest
 
 aiohttp = pytest.importorskip("aiohttp")
 
+from web_tools import FleetProc  # noqa: E402
+
 from fleet_controller.core.config import SimConfig  # noqa: E402
 from fleet_controller.core.geo import ground_distance_m  # noqa: E402
 from fleet_controller.experiments.run_report import build_run_report, load_run_record  # noqa: E402
@@ -168,53 +170,12 @@ def _render_text(renderable: Any, console_cls: Any) -> str:
 # -- the real thing: fleet run --fcs 2 --web in a real browser --------------------------------
 
 
-class _Proc:
-    """A ``fleet`` sub-process; the web view's URL from its stderr."""
-
-    def __init__(self, argv: list[str]) -> None:
-        import threading
-
-        self.proc = subprocess.Popen(
-            argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        self.err: list[str] = []
-        self.url: str | None = None
-        self._seen = threading.Event()
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.err.append(line)
-            if "web view at " in line and self.url is None:
-                self.url = line.split("web view at ", 1)[1].strip()
-                self._seen.set()
-
-    def wait_url(self, timeout_s: float = 60.0) -> str:
-        if not self._seen.wait(timeout_s):
-            self.proc.kill()
-            raise AssertionError("no web view URL on stderr: " + "".join(self.err)[-2000:])
-        assert self.url is not None
-        return self.url
-
-    def finish(self, timeout_s: float = 120.0) -> tuple[int, str, str]:
-        assert self.proc.stdout is not None
-        out = self.proc.stdout.read()  # stderr is _read's alone: every line of it
-        self.proc.wait(timeout_s)
-        self._t.join(5)
-        self.proc.stdout.close()
-        if self.proc.stderr is not None:
-            self.proc.stderr.close()
-        return self.proc.returncode, out, "".join(self.err)
-
-
 @pytest.fixture(scope="module")
 def two_fc_session(browser, tmp_path_factory) -> SimpleNamespace:
     """``fleet run --fcs 2 --web --dashboard --record --geojson`` watched in Chromium."""
     d: Path = tmp_path_factory.mktemp("web-fcs")
     t0 = time.monotonic()
-    p = _Proc(
+    p = FleetProc(
         [
             *FLEET, "run", "--fcs", "2", "--vehicles", "2", "--hours", "0.4",
             "--speedup", "400", "--tau", "4", "--seed", "3", "--web", "127.0.0.1:0",
