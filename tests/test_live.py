@@ -43,7 +43,7 @@ def test_fleet_run_json_tlog_and_inspect(tmp_path) -> None:
             "--hours",
             "2",
             "--speedup",
-            "300",
+            "600",  # a paced clock: a slow or loaded machine makes it longer, not lossy
             "--tau",
             "6",
             "--json",
@@ -116,11 +116,13 @@ async def test_twin_agreement_with_the_fast_simulator() -> None:
     seeds = (0, 1)
     cfgs = [SimConfig(uavs=6, tau_min=5.0, seed=s, xi=0.55, weeks=3.0 / 168) for s in seeds]
     sim_runs = [run_trial(cfg) for cfg in cfgs]
-    # both live runs side by side (each is a few % of a core at 200x; at 300-500x a slower or
-    # loaded machine answers late and the medians drift: 6.2 vs 11.4-20.9 min)
+    # both live runs side by side; each on a paced clock, which holds back while the loop is
+    # behind (unpaced, at 300-500x on a loaded machine, the medians drifted: 6.2 against
+    # 11.4-20.9 min; paced at 400x beside two busy processes: 6.2 against 7.2)
     live_runs = await asyncio.wait_for(
-        asyncio.gather(*(run_live(LiveConfig(sim=c, hours=3.0, speedup=200)) for c in cfgs)), 240
+        asyncio.gather(*(run_live(LiveConfig(sim=c, hours=3.0, speedup=400)) for c in cfgs)), 240
     )
+    assert all(r["clock_held_s"] >= 0.0 for r in live_runs)
     for key in ("delivered", "aborted"):
         a = sum(r[key] for r in sim_runs)
         b = sum(r[key] for r in live_runs)

@@ -302,7 +302,7 @@ async def test_an_auction_in_the_loop_agrees_with_the_fast_simulator() -> None:
     sim_runs = [run_trial(c) for c in cfgs]
     live_runs = await asyncio.wait_for(
         asyncio.gather(
-            *(run_region_live(LiveConfig(sim=c, hours=hours, speedup=250.0)) for c in cfgs)
+            *(run_region_live(LiveConfig(sim=c, hours=hours, speedup=500.0)) for c in cfgs)
         ),
         120,
     )

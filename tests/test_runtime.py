@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import io
 import itertools
 import json
 from contextlib import AsyncExitStack
@@ -72,10 +73,25 @@ async def fake_run(
         if prepare is not None:
             prepare(vs)
         cfg = LiveConfig(sim=sim, hours=hours, speedup=speedup, **live)
-        m = await asyncio.wait_for(
-            run_live(cfg, vehicles=vs, clock=clock, bus=bus, on_start=on_start), timeout=120
-        )
+        m = await _within(run_live(cfg, vehicles=vs, clock=clock, bus=bus, on_start=on_start))
     return m, vs
+
+
+async def _within(coro, timeout_s: float = 120.0):
+    """``coro``'s result, or a failure naming where every task was at ``timeout_s``. (Not
+    ``wait_for``: it waits for the cancelled run to finish, and once, in a loaded CI run,
+    a run here was still waiting after four minutes, with no trace of where.)"""
+    task = asyncio.ensure_future(coro)
+    done, _ = await asyncio.wait({task}, timeout=timeout_s)
+    if done:
+        return task.result()
+    stacks = []
+    for t in asyncio.all_tasks():
+        out = io.StringIO()
+        t.print_stack(limit=8, file=out)
+        stacks.append(out.getvalue())
+    task.cancel()
+    raise AssertionError(f"no result in {timeout_s:g} s; the tasks:\n" + "\n".join(stacks))
 
 
 def _accounted(m: dict) -> None:
