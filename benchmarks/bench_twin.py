@@ -37,6 +37,9 @@ def agree(sim: list[dict], live: list[dict]) -> tuple[bool, str]:
     good = abs(ms - ml) <= 0.35 * max(ms, ml) + 1.0
     ok &= good
     notes.append(f"median {ms:.1f} vs {ml:.1f} min{'' if good else ' (!)'}")
+    lost = sum(r["lost"] for r in live)  # the tests' twin rule: no vehicle lost in the loop
+    ok &= lost == 0
+    notes.append(f"lost in the loop {lost}{'' if lost == 0 else ' (!)'}")
     return ok, ", ".join(notes)
 
 

@@ -716,10 +716,14 @@ def _region_worker(
                 raise RuntimeError("stopped before the region started")
             return epoch_at.result()
 
-        clock = ScaledClock(config.speedup, origin=origin, time_fn=time.time)
+        # Routed by auction, every process reads one sim time (one origin on the wall
+        # clock). Else each FC here is on its own: the process's own paced clock (None),
+        # which holds back while this process is behind.
+        clock = None
         tasks = [asyncio.create_task(watch())]
         routing: dict[str, Any] = {}
         if inbox is not None:
+            clock = ScaledClock(config.speedup, origin=origin, time_fn=time.time)
             tasks.append(asyncio.create_task(serve()))
             routing = {"epoch": epoch}
         try:
