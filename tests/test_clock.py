@@ -155,7 +155,7 @@ def test_a_paced_clock_does_not_count_the_wall_time_its_process_was_behind() -> 
         assert seen == sorted(seen)
         readings.append(seen[-1])
         clock.beat()
-        assert clock.now() == readings[-1]  # a beat never moves the reading
+        assert clock.now() == pytest.approx(readings[-1], abs=1e-9)  # a beat moves nothing
     # on-time beats count in full; the two late ones count 2 sim s each, no more
     assert readings == pytest.approx([1.0, 2.5, 4.5, 5.5, 7.5, 9.4])
     assert clock.held_s == pytest.approx(0.5 - 0.02 + 3.0 - 0.02)
@@ -189,3 +189,38 @@ def test_a_stalled_event_loop_moves_a_paced_clock_by_at_most_its_jump() -> None:
     later = clock.now()
     time.sleep(0.01)
     assert clock.now() - later >= 10.0  # no longer pacing: the wall clock at 1000x
+
+
+def test_paced_clocks_sharing_what_they_hold_back_hold_back_together() -> None:
+    """Two processes' clocks on one origin and one shared ``held``: what one of them holds
+    back, the other does too (it stands still until then: readings never go back)."""
+    import multiprocessing
+
+    held = multiprocessing.get_context("spawn").Value("d", 0.0)
+    t = [0.0]
+    a, b = (
+        PacedClock(10.0, origin=0.0, time_fn=lambda: t[0], shared_held=held) for _ in range(2)
+    )
+    a._pacing = b._pacing = True
+
+    def beats(until: float, *clocks: PacedClock) -> None:  # every 0.1 s: on time
+        while t[0] < until - 1e-9:
+            t[0] = round(t[0] + 0.1, 9)
+            for c in clocks:
+                c.beat()
+
+    beats(0.1, a, b)
+    assert a.now() == pytest.approx(1.0) and b.now() == pytest.approx(1.0)
+    beats(1.1, b)  # a's process is away for 1 s; b's beats on
+    seen_b = b.now()
+    assert seen_b == pytest.approx(11.0)
+    a.beat()  # a was late by 1 s less its cap (0.2 s at 10x): both hold that back
+    assert held.value == pytest.approx(0.8) and a.late_beats == 1 and b.late_beats == 0
+    assert a.now() == pytest.approx(3.0)
+    assert b.now() == seen_b  # b stands still rather than go back
+    beats(1.9, a, b)  # until the shared time has caught up with what b read
+    assert a.now() == pytest.approx(11.0) and b.now() == pytest.approx(11.0)
+    beats(2.0, a, b)
+    assert a.now() == pytest.approx(12.0) and b.now() == pytest.approx(12.0)
+    with pytest.raises(ValueError, match="shared_held"):
+        PacedClock(10.0, shared_held=0.5)

@@ -195,10 +195,12 @@ class PacedClock(ScaledClock):
     seconds past the last beat. When the pacer is late (the process was descheduled, or
     the event loop had a backlog of callbacks, or a long synchronous step ran), the wall
     time beyond that is not counted (:attr:`held_s`): the speedup the machine could not
-    give is not given, instead of every task seeing sim time jump. Readings stay
-    monotonic and continuous. Outside :meth:`pacing` it is a plain ScaledClock.
+    give is not given, instead of every task seeing sim time jump. Readings are monotonic.
+    Outside :meth:`pacing` it is a plain ScaledClock (but for what it held back).
 
-    For one process only: clocks shared across processes must not hold back alone.
+    Processes that must share one sim time (one ``origin`` on ``time.time``) share
+    ``shared_held``, a ``multiprocessing.Value("d")``: what any one of them holds back,
+    all of them do (each, monotonic, stands still until the held time has passed).
 
     Parameters
     ----------
@@ -207,6 +209,8 @@ class PacedClock(ScaledClock):
     max_jump_s : float, default 2
         The most sim time that passes with the process behind (> 0). The pacer's period
         is half of it in wall time (at least 1 ms).
+    shared_held : multiprocessing.Value, optional
+        Wall seconds held back, shared by every process on this clock.
     origin, offset_s, time_fn
         As for :class:`ScaledClock`.
     """
@@ -216,6 +220,7 @@ class PacedClock(ScaledClock):
         speedup: float = 1.0,
         *,
         max_jump_s: float = 2.0,
+        shared_held: Any = None,
         origin: float | None = None,
         offset_s: float = 0.0,
         time_fn: Callable[[], float] = time.monotonic,
@@ -225,16 +230,22 @@ class PacedClock(ScaledClock):
             raise ValueError(f"max_jump_s must be a finite number > 0, got {max_jump_s!r}")
         if not (math.isfinite(max_jump_s) and max_jump_s > 0):
             raise ValueError(f"max_jump_s must be a finite number > 0, got {max_jump_s!r}")
+        if shared_held is not None and not (
+            hasattr(shared_held, "value") and callable(getattr(shared_held, "get_lock", None))
+        ):
+            raise ValueError(
+                f"shared_held must be a multiprocessing.Value('d'), got {shared_held!r}"
+            )
         self.max_jump_s = float(max_jump_s)
         #: Wall seconds between beats, and the most wall time one gap counts for.
         self.beat_wall_s = max(0.001, self.max_jump_s / self.speedup / 2.0)
         self._cap_wall_s = 2.0 * self.beat_wall_s
-        #: Wall seconds not counted because the process was behind.
-        self.held_s = 0.0
-        #: How many beats found the process behind.
+        self._shared = shared_held
+        self._held = 0.0  # without shared_held
+        #: How many of this process's beats found it behind.
         self.late_beats = 0
         self._beat_w = self.origin  # wall time of the last beat
-        self._beat_sim = 0.0  # sim time (less offset_s) at the last beat
+        self._last = -math.inf  # the latest reading: readings never go back
         self._pacing = False
 
     def __repr__(self) -> str:
@@ -243,24 +254,39 @@ class PacedClock(ScaledClock):
             f"held_s={self.held_s:.3f})"
         )
 
-    def _since_beat(self, w: float) -> float:
-        gap = w - self._beat_w
-        if self._pacing and gap > self._cap_wall_s:
-            gap = self._cap_wall_s
-        return gap * self.speedup
+    @property
+    def held_s(self) -> float:
+        """Wall seconds not counted because the process (or one sharing it) was behind."""
+        return float(self._shared.value) if self._shared is not None else self._held
 
     def now(self) -> float:
         """Sim seconds: at most ``max_jump_s`` past the last beat while pacing."""
-        return self._beat_sim + self._since_beat(self.time_fn()) + self.offset_s
+        w = self.time_fn()
+        if self._pacing and w - self._beat_w > self._cap_wall_s:
+            w = self._beat_w + self._cap_wall_s
+        t = (w - self.origin - self.held_s) * self.speedup + self.offset_s
+        if t < self._last:
+            return self._last
+        self._last = t
+        return t
+
+    def shift(self, delta_s: float) -> None:
+        """Move sim time by ``delta_s`` (readings after a shift back start from there)."""
+        super().shift(delta_s)
+        self._last += float(delta_s)
 
     def beat(self) -> None:
         """The pacer's beat: wall time past the cap since the last beat is not counted."""
         w = self.time_fn()
         gap = w - self._beat_w
         if self._pacing and gap > self._cap_wall_s:
-            self.held_s += gap - self._cap_wall_s
+            excess = gap - self._cap_wall_s
+            if self._shared is None:
+                self._held += excess
+            else:
+                with self._shared.get_lock():
+                    self._shared.value += excess
             self.late_beats += 1
-        self._beat_sim += self._since_beat(w)
         self._beat_w = w
 
     @property

@@ -479,10 +479,12 @@ async def run_region_live(
     groups = [list(range(k, n, processes)) for k in range(min(processes, n))]
     auction = config.sim.routing == "auction"
     inboxes = [ctx.Queue() if auction else None for _ in groups]
+    # routed by auction: one sim time in every process, held back together (wall s)
+    held = ctx.Value("d", 0.0) if auction else None
     workers = [
         ctx.Process(
             target=_region_worker,
-            args=(config, group, origin, halt, results, kwargs, inboxes[k]),
+            args=(config, group, origin, halt, results, kwargs, inboxes[k], held),
             name=f"fleet-region-{k}",
             daemon=True,
         )
@@ -490,7 +492,10 @@ async def run_region_live(
     ]
     for w in workers:
         w.start()
-    router = _RemoteRouter(config, groups, inboxes, origin) if auction else None
+    router = _RemoteRouter(config, groups, inboxes, origin, held) if auction else None
+    pacing = contextlib.AsyncExitStack()
+    if router is not None:
+        await pacing.enter_async_context(router.clock.pacing())
     outcomes: list[FcOutcome] = []
     errors: list[str] = []
     grace_s = config.land_timeout_s + 30.0  # for the others to land and report, once halted
@@ -527,6 +532,7 @@ async def run_region_live(
         halt.set()
         if router is not None:
             await router.close()
+        await pacing.aclose()
         for w in workers:
             await asyncio.to_thread(w.join, grace_s)
             if w.is_alive():
@@ -557,9 +563,16 @@ class _RemoteRouter:
     ``("ready", k)``, ``("offer", id, Offer dict)``), read by :meth:`handle`."""
 
     def __init__(
-        self, config: LiveConfig, groups: list[list[int]], inboxes: list[Any], origin: float
+        self,
+        config: LiveConfig,
+        groups: list[list[int]],
+        inboxes: list[Any],
+        origin: float,
+        held: Any = None,
     ) -> None:
         self.config = config
+        #: the region's sim time, as every worker reads it (``held``: shared, see PacedClock)
+        self.clock = PacedClock(config.speedup, origin=origin, time_fn=time.time, shared_held=held)
         self.groups = groups
         self.inboxes = inboxes
         self.where = {j: k for k, g in enumerate(groups) for j in g}
@@ -580,9 +593,7 @@ class _RemoteRouter:
         if kind == "vehicles":
             self.vehicles_ready.add(int(item[1]))
             if len(self.vehicles_ready) == len(self.groups) and self.epoch_s is None:
-                self.epoch_s = ScaledClock(
-                    self.config.speedup, origin=self.origin, time_fn=time.time
-                ).now()
+                self.epoch_s = self.clock.now()
                 for inbox in self.inboxes:
                     inbox.put(("epoch", self.epoch_s))
         elif kind == "ready":
@@ -612,7 +623,7 @@ class _RemoteRouter:
 
     async def _run(self) -> None:
         assert self.epoch_s is not None
-        clock = ScaledClock(self.config.speedup, origin=self.origin, time_fn=time.time)
+        clock = self.clock
         region = self.region
         loop = asyncio.get_running_loop()
 
@@ -666,6 +677,7 @@ def _region_worker(
     results: Any,
     kwargs: dict[str, Any],
     inbox: Any = None,
+    held: Any = None,
 ) -> None:
     """One process of a region: FCs ``fcs``; each FC's outcome (or error text) to
     ``results``. The parent stops it with ``halt``, never with a signal. With ``inbox``
@@ -717,17 +729,22 @@ def _region_worker(
             return epoch_at.result()
 
         # Routed by auction, every process reads one sim time (one origin on the wall
-        # clock). Else each FC here is on its own: the process's own paced clock (None),
-        # which holds back while this process is behind.
+        # clock), held back together while any of them is behind (``held``). Else each FC
+        # here is on its own: the process's own paced clock (None).
         clock = None
+        pacing = contextlib.AsyncExitStack()
         tasks = [asyncio.create_task(watch())]
         routing: dict[str, Any] = {}
         if inbox is not None:
-            clock = ScaledClock(config.speedup, origin=origin, time_fn=time.time)
+            clock = PacedClock(config.speedup, origin=origin, time_fn=time.time, shared_held=held)
+            await pacing.enter_async_context(clock.pacing())
             tasks.append(asyncio.create_task(serve()))
             routing = {"epoch": epoch}
         try:
-            async with open_region(config, fcs=fcs, clock=clock, **routing, **kwargs) as region:
+            async with (
+                pacing,
+                open_region(config, fcs=fcs, clock=clock, **routing, **kwargs) as region,
+            ):
                 runs.update(zip(region.indices, region.runs, strict=True))
                 if inbox is not None:
                     results.put(("ready", fcs[0]))
