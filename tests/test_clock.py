@@ -198,9 +198,7 @@ def test_paced_clocks_sharing_what_they_hold_back_hold_back_together() -> None:
 
     held = multiprocessing.get_context("spawn").Value("d", 0.0)
     t = [0.0]
-    a, b = (
-        PacedClock(10.0, origin=0.0, time_fn=lambda: t[0], shared_held=held) for _ in range(2)
-    )
+    a, b = (PacedClock(10.0, origin=0.0, time_fn=lambda: t[0], shared_held=held) for _ in range(2))
     a._pacing = b._pacing = True
 
     def beats(until: float, *clocks: PacedClock) -> None:  # every 0.1 s: on time
