@@ -687,6 +687,9 @@ async def test_a_second_fc_on_the_same_prefix_is_noticed_by_both(
             fcs.append(procs.spawn(f"fc{j}", *argv))
         for j, fc in enumerate(fcs):
             assert await procs.wait(fc) == 0, procs.log(f"fc{j}")
+        # the agents go while their vehicles are still there, so that they land them (after
+        # the fleet, an agent still flying waited out the teardown's 30 s grace)
+        await procs.stop_all()
     for j in range(2):
         m = fc_result(procs, f"fc{j}")
         err = (tmp_path / f"fc{j}.err").read_text(errors="replace")
