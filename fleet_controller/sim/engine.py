@@ -132,52 +132,74 @@ _ScoreTerms = tuple[float, float, float, float, float, float, float, float, floa
 
 
 class _SparseRows:
-    """A (UAVs, orders) array of which only a few rows ever hold anything but ``fill``:
-    those rows alone (a window's end, which most policies never have)."""
+    """A (UAVs, orders) array of which only some rows ever hold anything but ``fill``:
+    those rows alone (a window's end, which many policies never have), in one block."""
 
-    __slots__ = ("fill", "n", "rows", "width")
+    __slots__ = ("_block", "_ids", "_m", "_pos", "fill", "n", "width")
 
     def __init__(self, n: int, width: int, fill: float) -> None:
         self.n = n
         self.width = width
         self.fill = fill
-        self.rows: dict[int, np.ndarray] = {}
+        self._pos: dict[int, int] = {}  # UAV -> its row in the block
+        self._ids = np.empty(0, dtype=np.intp)  # the UAV of each row
+        self._block = np.empty((0, width))
+        self._m = 0  # rows in use
 
     def __contains__(self, i: int) -> bool:
-        return i in self.rows
+        return i in self._pos
 
     def __bool__(self) -> bool:
-        return bool(self.rows)
+        return self._m > 0
 
     def __getitem__(self, where: tuple[int, int]) -> float:
         i, k = where
-        row = self.rows.get(i)
-        return self.fill if row is None else float(row[k])
+        r = self._pos.get(i)
+        return self.fill if r is None else float(self._block[r, k])
 
     def row(self, i: int) -> np.ndarray:
-        """UAV ``i``'s row (from now on held)."""
-        row = self.rows.get(i)
-        if row is None:
-            row = self.rows[i] = np.full(self.width, self.fill)
-        return row
+        """UAV ``i``'s row (from now on held): a view, to use at once (adding a row or
+        widening makes a new block)."""
+        r = self._pos.get(i)
+        if r is None:
+            r = self._add(i)
+        return self._block[r]
+
+    def _add(self, i: int) -> int:
+        r = self._m
+        if r == self._block.shape[0]:
+            cap = min(self.n, max(4, 2 * r))
+            block = np.full((cap, self.width), self.fill)
+            block[:r] = self._block[:r]
+            ids = np.zeros(cap, dtype=np.intp)
+            ids[:r] = self._ids[:r]
+            self._block, self._ids = block, ids
+        else:
+            self._block[r].fill(self.fill)
+        self._ids[r] = i
+        self._pos[i] = r
+        self._m = r + 1
+        return r
 
     def column(self, k: int) -> np.ndarray:
         out = np.full(self.n, self.fill)
-        for i, row in self.rows.items():
-            out[i] = row[k]
+        m = self._m
+        if m:
+            out[self._ids[:m]] = self._block[:m, k]
         return out
 
     def set_column(self, k: int, values: np.ndarray) -> None:
         for i in (values != self.fill).nonzero()[0].tolist():
-            self.row(i)
-        for i, row in self.rows.items():
-            row[k] = values[i]
+            if i not in self._pos:
+                self._add(i)
+        m = self._m
+        if m:
+            self._block[:m, k] = values[self._ids[:m]]
 
     def widen(self, width: int) -> None:
-        for i, row in self.rows.items():
-            wide = np.full(width, self.fill)
-            wide[: row.size] = row
-            self.rows[i] = wide
+        wide = np.full((self._block.shape[0], width), self.fill)
+        wide[:, : self.width] = self._block
+        self._block = wide
         self.width = width
 
 
@@ -961,9 +983,9 @@ class Simulation:
                 waiting = waiting.tolist()
         elif self.skip_idle:  # a UAV outside its (widened) window cannot bid: don't ask it
             ta = self._ta[:, task.order_id].tolist()
-            if self._tb:  # (the few rows of windows that close)
-                k, ends = task.order_id, self._tb.rows
-                waiting = [i for i in waiting if ta[i] <= t and (i not in ends or t <= ends[i][k])]
+            if self._tb:  # (the rows of windows that close)
+                k, ends = task.order_id, self._tb
+                waiting = [i for i in waiting if ta[i] <= t and t <= ends[i, k]]
             else:  # every window stays open
                 waiting = [i for i in waiting if ta[i] <= t]
         # The immediate bids as (value, UAV) pairs, and the other bids (reservations) as
