@@ -222,3 +222,19 @@ def test_paced_clocks_sharing_what_they_hold_back_hold_back_together() -> None:
     assert a.now() == pytest.approx(12.0) and b.now() == pytest.approx(12.0)
     with pytest.raises(ValueError, match="shared_held"):
         PacedClock(10.0, shared_held=0.5)
+
+
+@pytest.mark.asyncio
+async def test_fleet_run_paces_the_embedded_emulator_by_its_max_clock_jump() -> None:
+    from fleet_controller.core.errors import ConfigError
+    from fleet_controller.runtime.fleet import open_fleet
+
+    sim = SimConfig(uavs=2, tau_min=30.0, seed=1)
+    cfg = LiveConfig(sim=sim, hours=0.01, speedup=100.0, max_clock_jump_s=0.5)
+    async with open_fleet(cfg) as run:
+        base = run.clock.base  # type: ignore[union-attr]
+        assert isinstance(base, PacedClock) and base.max_jump_s == 0.5
+        assert base._pacing
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ConfigError, match="max_clock_jump_s"):
+            LiveConfig(sim=sim, max_clock_jump_s=bad)

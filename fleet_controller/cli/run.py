@@ -71,6 +71,7 @@ def _live_config(args: argparse.Namespace) -> LiveConfig:
         signing_state_path=state_path,
         vehicle_backend=args.vehicle_backend,
         flight_rates_hz=args.flight_rates,
+        max_clock_jump_s=args.max_clock_jump,
     )
     if cfg.sim.fcs is not None and cfg.sim.n_fcs == 1:  # one FC is the paper's run
         from fleet_controller.runtime.region import cell_live_config
@@ -401,6 +402,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     r.add_argument(
         "--bid-window", type=float, default=0.5, metavar="S", help="wall seconds per auction"
+    )
+    r.add_argument(
+        "--max-clock-jump",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="embedded emulator: the most sim seconds that pass at once while the process is "
+        "behind (smaller: closer to fleet sim on a busy machine, and slower)",
     )
     r.add_argument(
         "--processes",

@@ -97,12 +97,23 @@ class LiveConfig:
     signing_state_path: str | None = None
     vehicle_backend: str = "mavlink"
     land_timeout_s: float = 60.0
+    #: the most sim seconds that pass at once while the process is behind (the embedded
+    #: emulator's :class:`~fleet_controller.runtime.clock.PacedClock`): smaller is closer
+    #: to ``fleet sim`` on a busy machine, and slower
+    max_clock_jump_s: float = 2.0
     #: telemetry a flying vehicle is asked for (battery, position and status Hz, wall
     #: clock); None: :data:`fleet_controller.core.vehicle.FLIGHT_RATES_HZ`
     flight_rates_hz: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("hours", "speedup", "cruise_alt_m", "bid_window_s", "land_timeout_s"):
+        for name in (
+            "hours",
+            "speedup",
+            "cruise_alt_m",
+            "bid_window_s",
+            "land_timeout_s",
+            "max_clock_jump_s",
+        ):
             try:
                 check_number(name, getattr(self, name), lo=0.0, lo_open=True)
             except ValueError as exc:
@@ -416,7 +427,7 @@ async def _open_fleet(
                 vehicles = [every[i] for i in ids]
             else:  # the embedded emulator: vehicles and controller on one clock
                 if clock is None:  # all here: sim time holds back while the process is behind
-                    clock = PacedClock(config.speedup)
+                    clock = PacedClock(config.speedup, max_jump_s=config.max_clock_jump_s)
                     await stack.enter_async_context(clock.pacing())
                 base = clock
                 every = await _open_vehicles(stack, config, soh, run, base)
