@@ -6,7 +6,7 @@ the twin-agreement rule of ``tests/test_live.py`` (see ``bench_twin.agree``) to 
 records. Prints wall time, the CPU of the whole process tree and each child's peak RSS.
 
     python3 benchmarks/bench_region_live.py --fcs 2 --vehicles 250 --processes 2 \\
-        --speedup 100 --hours 1 --seeds 1 [--routing auction]
+        --speedup 100 --hours 1 --seeds 1 [--routing auction] [--max-clock-jump 0.5]
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--tau", type=float, help="per FC (default: 15 min x 25 / vehicles)")
     ap.add_argument("--routing", default="nearest", help="which FC takes an order")
+    ap.add_argument("--max-clock-jump", type=float, default=2.0, help="fleet run's, sim s")
     args = ap.parse_args()
     tau = args.tau if args.tau is not None else 15.0 * 25 / args.vehicles
     sims, runs = [], []
@@ -62,6 +63,7 @@ def main() -> None:
             *("--processes", str(args.processes), "--tau", str(tau)),
             *("--hours", str(args.hours), "--speedup", str(args.speedup)),
             *("--seed", str(seed), "--routing", args.routing, "--json"),
+            *("--max-clock-jump", str(args.max_clock_jump)),
         ]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         w0 = time.perf_counter()
