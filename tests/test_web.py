@@ -20,7 +20,7 @@ import pytest
 
 aiohttp = pytest.importorskip("aiohttp")
 
-from web_tools import FleetProc  # noqa: E402
+from web_tools import FleetProc, record_frames  # noqa: E402
 
 from fleet_controller.core.config import SimConfig  # noqa: E402
 from fleet_controller.core.geo import destination, ground_distance_m  # noqa: E402
@@ -221,9 +221,7 @@ async def test_live_frames_of_a_run_with_fake_vehicles() -> None:
 
     async def watch() -> None:
         await started
-        while True:
-            frames.append(source.frame())
-            await asyncio.sleep(0.05)
+        await record_frames(source, frames, 0.05)
 
     async with AsyncExitStack() as stack:
         vs = [
@@ -278,11 +276,6 @@ async def test_live_frames_of_an_fc_without_its_agents() -> None:
     source = LiveSource(title="fleet fc")
     frames: list[dict[str, Any]] = []
 
-    async def watch() -> None:
-        while True:
-            frames.append(source.frame())
-            await asyncio.sleep(0.05)
-
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(InProcessBus())
         vs = [
@@ -298,7 +291,7 @@ async def test_live_frames_of_an_fc_without_its_agents() -> None:
         )
         assert not run.agents
         source.attach(run)
-        watcher = asyncio.create_task(watch())
+        watcher = asyncio.create_task(record_frames(source, frames, 0.05))
         await asyncio.wait_for(run.wait(), timeout=60)
         watcher.cancel()
         metrics = fleet_metrics(run)

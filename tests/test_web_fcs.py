@@ -18,7 +18,7 @@ import pytest
 
 aiohttp = pytest.importorskip("aiohttp")
 
-from web_tools import FleetProc  # noqa: E402
+from web_tools import FleetProc, record_frames  # noqa: E402
 
 from fleet_controller.core.config import SimConfig  # noqa: E402
 from fleet_controller.core.geo import ground_distance_m  # noqa: E402
@@ -59,14 +59,9 @@ async def test_every_view_of_a_region_shows_each_fc_and_each_uav_with_its_fc(tmp
 
     frames: list[dict[str, Any]] = []
 
-    async def watch() -> None:
-        while True:
-            frames.append(source.frame())
-            await asyncio.sleep(0.1)
-
     async with AsyncExitStack() as stack:
         region = await stack.enter_async_context(open_region(cfg, on_fc_start=on_fc_start))
-        watcher = asyncio.create_task(watch())
+        watcher = asyncio.create_task(record_frames(source, frames, 0.1))
         await region.wait()
         watcher.cancel()
         text = _render_text(render(region), Console)

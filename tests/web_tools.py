@@ -3,8 +3,17 @@ in the background, for the URL of the web view it prints."""
 
 from __future__ import annotations
 
+import asyncio
 import subprocess
 import threading
+from typing import Any
+
+
+async def record_frames(source: Any, frames: list[dict[str, Any]], period_s: float) -> None:
+    """Append ``source.frame()`` to ``frames`` every ``period_s`` until cancelled."""
+    while True:
+        frames.append(source.frame())
+        await asyncio.sleep(period_s)
 
 
 class FleetProc:
