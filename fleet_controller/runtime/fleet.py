@@ -105,6 +105,11 @@ class LiveConfig:
     #: clock); None: :data:`fleet_controller.core.vehicle.FLIGHT_RATES_HZ`
     flight_rates_hz: tuple[float, float] | None = None
 
+    def paced_clock(self, **kwargs: Any) -> PacedClock:
+        """A :class:`PacedClock` at this run's speedup and jump bound (``kwargs``: its
+        ``origin``, ``time_fn``, ``shared_held``)."""
+        return PacedClock(self.speedup, max_jump_s=self.max_clock_jump_s, **kwargs)
+
     def __post_init__(self) -> None:
         for name in (
             "hours",
@@ -427,7 +432,7 @@ async def _open_fleet(
                 vehicles = [every[i] for i in ids]
             else:  # the embedded emulator: vehicles and controller on one clock
                 if clock is None:  # all here: sim time holds back while the process is behind
-                    clock = PacedClock(config.speedup, max_jump_s=config.max_clock_jump_s)
+                    clock = config.paced_clock()
                     await stack.enter_async_context(clock.pacing())
                 base = clock
                 every = await _open_vehicles(stack, config, soh, run, base)

@@ -54,7 +54,7 @@ from fleet_controller.core.region import (
     offer_bound_s,
     region_orders,
 )
-from fleet_controller.runtime.clock import PacedClock, ScaledClock
+from fleet_controller.runtime.clock import ScaledClock
 from fleet_controller.runtime.fc_service import FcService
 from fleet_controller.runtime.fleet import (
     LiveConfig,
@@ -239,9 +239,7 @@ async def open_region(
             )
     orders = region_orders(config.sim)
     # all here: one paced clock that holds sim time back while the process is behind
-    paced = (
-        PacedClock(config.speedup, max_jump_s=config.max_clock_jump_s) if clock is None else None
-    )
+    paced = config.paced_clock() if clock is None else None
     region = RegionRun(config, orders, clock=clock or paced)
     cells = cell_live_configs(config)
     wanted = list(range(len(cells)) if fcs is None else fcs)
@@ -574,13 +572,7 @@ class _RemoteRouter:
     ) -> None:
         self.config = config
         #: the region's sim time, as every worker reads it (``held``: shared, see PacedClock)
-        self.clock = PacedClock(
-            config.speedup,
-            max_jump_s=config.max_clock_jump_s,
-            origin=origin,
-            time_fn=time.time,
-            shared_held=held,
-        )
+        self.clock = config.paced_clock(origin=origin, time_fn=time.time, shared_held=held)
         self.groups = groups
         self.inboxes = inboxes
         self.where = {j: k for k, g in enumerate(groups) for j in g}
@@ -744,13 +736,7 @@ def _region_worker(
         tasks = [asyncio.create_task(watch())]
         routing: dict[str, Any] = {}
         if inbox is not None:
-            clock = PacedClock(
-                config.speedup,
-                max_jump_s=config.max_clock_jump_s,
-                origin=origin,
-                time_fn=time.time,
-                shared_held=held,
-            )
+            clock = config.paced_clock(origin=origin, time_fn=time.time, shared_held=held)
             await pacing.enter_async_context(clock.pacing())
             tasks.append(asyncio.create_task(serve()))
             routing = {"epoch": epoch}
