@@ -174,8 +174,7 @@ class _SparseRows:
             ids = np.zeros(cap, dtype=np.intp)
             ids[:r] = self._ids[:r]
             self._block, self._ids = block, ids
-        else:
-            self._block[r].fill(self.fill)
+        # (rows past the used ones are never written: they hold ``fill`` already)
         self._ids[r] = i
         self._pos[i] = r
         self._m = r + 1
