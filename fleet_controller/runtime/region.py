@@ -576,7 +576,6 @@ class _RemoteRouter:
         self.groups = groups
         self.inboxes = inboxes
         self.where = {j: k for k, g in enumerate(groups) for j in g}
-        self.origin = origin
         self.region = RegionRun(config, region_orders(config.sim))
         self.epoch_s: float | None = None
         self.vehicles_ready: set[int] = set()
