@@ -300,9 +300,14 @@ async def test_an_auction_in_the_loop_agrees_with_the_fast_simulator() -> None:
         for s in (0, 1)
     ]
     sim_runs = [run_trial(c) for c in cfgs]
+    # two regions of 2 FCs in one loop: at 500x with the default 2 s bound a fresh-clone CI
+    # lost a vehicle (it disarmed outbound); 0.5 s keeps each hop's latency small
     live_runs = await asyncio.wait_for(
         asyncio.gather(
-            *(run_region_live(LiveConfig(sim=c, hours=hours, speedup=500.0)) for c in cfgs)
+            *(
+                run_region_live(LiveConfig(sim=c, hours=hours, speedup=400.0, max_clock_jump_s=0.5))
+                for c in cfgs
+            )
         ),
         120,
     )
