@@ -146,6 +146,22 @@ async def test_the_in_process_bus_reads_raw_input_as_mqtt_does() -> None:
 
 
 @pytest.mark.asyncio
+async def test_the_in_process_bus_routes_by_type_as_subscriptions_come_and_go() -> None:
+    bid = Bid(task_id=1, uav_id=2, value=0.5)
+    award = Award(task_id=1, order_id=1, uav_id=2)
+    async with InProcessBus() as bus, bus.subscribe(Bid) as first:
+        await bus.publish(bid)  # (Bid's subscribers are now known to the bus)
+        async with bus.subscribe(Bid, Award) as late, bus.subscribe() as every:
+            await bus.publish(bid)
+            await bus.publish(award)
+            assert await _take(late, 2) == [bid, award]
+            assert await _take(every, 2) == [bid, award]
+        await bus.publish(bid)  # the closed ones get nothing more
+        assert await _take(first, 3) == [bid, bid, bid]
+        assert late._queue.empty() and every._queue.empty()
+
+
+@pytest.mark.asyncio
 async def test_a_subscription_without_invalid_message_never_sees_bad_input() -> None:
     async with InProcessBus() as bus, bus.subscribe() as everything:
         await bus.publish(b"not json")

@@ -195,9 +195,10 @@ class _Sub:
         self._kinds = kinds
         self._queue: asyncio.Queue[Message | InvalidMessage | None] = asyncio.Queue()
         bus._subs.append(self)
+        bus._by_type.clear()
 
-    def wants(self, msg: Message | InvalidMessage) -> bool:
-        return isinstance(msg, self._kinds or MESSAGE_TYPES)
+    def wants_type(self, kind: type) -> bool:
+        return issubclass(kind, self._kinds or MESSAGE_TYPES)
 
     async def __aenter__(self) -> _Sub:
         return self
@@ -210,6 +211,7 @@ class _Sub:
     ) -> None:
         if self in self._bus._subs:
             self._bus._subs.remove(self)
+            self._bus._by_type.clear()
 
     def __aiter__(self) -> AsyncIterator[Message]:
         return self._iter()
@@ -232,6 +234,10 @@ class InProcessBus:
 
     def __init__(self, prefix: str = "fleet") -> None:
         self._subs: list[_Sub] = []
+        # the subscribers of each message type, in subscription order (cleared when the
+        # subscriptions change): a fleet's hundreds of bids per task are not each matched
+        # against every agent's subscription
+        self._by_type: dict[type, list[_Sub]] = {}
         self.prefix = prefix
         self.published = 0
         self.invalid: Counter[str] = Counter()
@@ -246,6 +252,7 @@ class InProcessBus:
         for sub in list(self._subs):
             sub._queue.put_nowait(None)
         self._subs.clear()
+        self._by_type.clear()
 
     async def publish(self, msg: Message | bytes | str | Mapping[str, Any]) -> None:
         """Deliver to every matching subscriber; raw input is decoded first.
@@ -271,9 +278,12 @@ class InProcessBus:
 
     def _deliver(self, msg: Message | InvalidMessage) -> None:
         self.published += 1
-        for sub in self._subs:
-            if sub.wants(msg):
-                sub._queue.put_nowait(msg)
+        kind = type(msg)
+        subs = self._by_type.get(kind)
+        if subs is None:
+            subs = self._by_type[kind] = [s for s in self._subs if s.wants_type(kind)]
+        for sub in subs:
+            sub._queue.put_nowait(msg)
 
     def subscribe(self, *kinds: type[Message] | type[InvalidMessage]) -> _Sub:
         """A new subscription (registered immediately); ``InvalidMessage`` only if asked."""
