@@ -204,6 +204,10 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(
     made = 0
     checked = 0
     closers: set[int] = set()
+
+    def ea(i: int, oid: int) -> float:  # the start of a window that stays open, by definition
+        return sim._ta[i, oid] if sim._tb[i, oid] == np.inf else np.inf
+
     for stop in np.linspace(0.01, 0.5, 40) * 7 * 24 * 3600:
         sim.advance(stop)
         ids = sim.fc.queue.ids()
@@ -213,17 +217,17 @@ def test_the_slot_search_index_follows_the_queue_and_the_waiting_uavs(
         assert sim._n_general == len(general)
         assert sorted(sim._uniform) == [i for i in sim._wait if i in sim._uniform]
         for q, oid in enumerate(ids):
-            want = min((sim._ea[i, oid] for i in general), default=np.inf)
+            want = min((ea(i, oid) for i in general), default=np.inf)
             assert sim._qa[q] == want
             listed = sim._kc[oid] if lists else -1
             if listed >= 0:  # the `listed` earliest starts, in order, and who they are
                 made += 1
-                starts = sorted(sim._ea[i, oid] for i in general)
+                starts = sorted(ea(i, oid) for i in general)
                 kv, ki = sim._kv[:, oid], sim._ki[:, oid]
                 assert kv[:listed].tolist() == starts[:listed]
-                assert [sim._ea[i, oid] for i in ki[:listed]] == starts[:listed]
+                assert [ea(i, oid) for i in ki[:listed]] == starts[:listed]
                 assert set(ki[:listed].tolist()) <= set(general)
-                others = [sim._ea[i, oid] for i in general if i not in ki[:listed]]
+                others = [ea(i, oid) for i in general if i not in ki[:listed]]
                 if listed:
                     assert all(v >= kv[listed - 1] for v in others)
                 if sim._kall[oid]:

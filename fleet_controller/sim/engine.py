@@ -195,6 +195,25 @@ class _SparseRows:
         if m:
             self._block[:m, k] = values[self._ids[:m]]
 
+    def close(self, starts: np.ndarray, cols: np.ndarray) -> None:
+        """Set ``starts`` (a row per UAV, a column per order of ``cols``) to +inf where this
+        array (a window's end) is not ``fill``: the window closes again."""
+        m = self._m
+        if m:
+            ids = self._ids[:m]
+            rows = starts[ids]
+            np.putmask(rows, self._block[:m][:, cols] != self.fill, np.inf)
+            starts[ids] = rows
+
+    def close_column(self, starts: np.ndarray, k: int) -> np.ndarray:
+        """:meth:`close` of one order's column ``starts`` (a copy, changed)."""
+        starts = starts.copy()
+        m = self._m
+        if m:
+            ids = self._ids[:m]
+            starts[ids] = np.where(self._block[:m, k] != self.fill, np.inf, starts[ids])
+        return starts
+
     def widen(self, width: int) -> None:
         wide = np.full((self._block.shape[0], width), self.fill)
         wide[:, : self.width] = self._block
@@ -306,17 +325,17 @@ class Simulation:
         self._token = [0] * n
         self._arrival_s = [o.arrival_s for o in self._orders]
         # Bid windows [ta, tb] in time, per UAV and order; only the rows of waiting UAVs are
-        # current. ``_ea`` is the start of each window that stays open (``tb`` is +inf, the
-        # usual case: charging only brings a UAV closer to bidding), +inf for the others.
+        # current. "ea" is the start of each window that stays open (``tb`` is +inf, the
+        # usual case: charging only brings a UAV closer to bidding), +inf for the others: not
+        # stored, but read from ``_ta`` and the few rows of ``_tb`` (_ea_rows, _ea_row).
         # ``_eb`` is the end of each window open from the start (``ta`` is -inf) that closes
         # (a policy that prefers low SoC), -inf for the others; ``_closers`` are the waiting
         # UAVs with such windows. The other windows that close again (none of the policies
         # here has them) are listed in ``_closing``. A UAV whose window is the same for
         # every task (a threshold) is "uniform": its start is in ``_uniform`` while it
-        # waits, and it has no ``_ea`` row.
+        # waits, and its "ea" row is never read (_wfloor hides it).
         self._ta = np.full((n, self._n_orders), np.inf)
         self._tb = _SparseRows(n, self._n_orders, np.inf)  # (rows of the UAVs below +inf)
-        self._ea = np.full((n, self._n_orders), np.inf)
         self._eb = _SparseRows(n, self._n_orders, -np.inf)  # (those that may be finite)
         self._closers: set[int] = set()
         self._closing: dict[int, list[tuple[int, float, float]]] = {}  # UAV -> (order, ta, tb)
@@ -333,8 +352,8 @@ class Simulation:
         self._n_general = 0
         self._offsets = np.arange(self._n_orders + 1) * self._period
         # The queue's order ids in queue order, and for each the earliest time a waiting UAV
-        # is in an open window for it (min of _ea over the waiting UAVs): the slot search
-        # reads only these. _hit caches the first candidate slot (None: not known), or
+        # is in an open window for it (min of the "ea" starts over the waiting UAVs): the
+        # slot search reads only these. _hit caches the first candidate slot (None: not known), or
         # only a lower bound of it (_hit_exact False).
         self._qids = np.zeros(self._n_orders + 1, dtype=np.intp)
         self._qa = np.zeros(self._n_orders + 1)
@@ -344,7 +363,7 @@ class Simulation:
         # _kv the times, _ki the UAVs (-1: none), _kc how many are listed. Every waiting UAV
         # that is not listed starts no earlier than the last one listed; _kall: those all
         # start never (inf). _qa is _kv[0] in queue order. A UAV that leaves is taken off
-        # the lists it is on, and a list it empties is computed again from _ea: a leave
+        # the lists it is on, and a list it empties is computed again from the starts: a leave
         # costs the lists, not the fleet times the queue.
         self._K = _list_length(n)
         self._kv = np.full((self._K, self._n_orders), np.inf)
@@ -512,7 +531,8 @@ class Simulation:
         return self._obs_window_to_true(lo, hi)
 
     def _windows_for(self, i: int, ids: np.ndarray) -> np.ndarray:
-        """Store UAV ``i``'s bid windows for orders ``ids``; returns their ``_ea``."""
+        """Store UAV ``i``'s bid windows for orders ``ids``; returns their "ea" starts
+        (:meth:`_ea_rows`)."""
         if not ids.size:
             return np.empty(0)
         lo = self._rising_lo(self.agents[i], ids)
@@ -527,7 +547,6 @@ class Simulation:
         self._ta[i][ids] = ta
         if i in self._tb:
             self._tb.row(i)[ids] = np.inf
-        self._ea[i][ids] = ta
         if i in self._eb:
             self._eb.row(i)[ids] = -np.inf
         return ta
@@ -539,7 +558,6 @@ class Simulation:
         self._ta[i][ids] = ta
         self._tb.row(i)[ids] = tb
         ea = np.where(tb == np.inf, ta, np.inf)
-        self._ea[i][ids] = ea
         closes = np.isfinite(tb)
         now = closes & (ta == -np.inf)
         if now.any():
@@ -554,12 +572,32 @@ class Simulation:
             )
         return ea
 
+    def _ea_rows(self, oids: np.ndarray) -> np.ndarray:
+        """The start of each window that stays open, for every UAV (rows) and the orders
+        ``oids`` (columns): ``_ta``, +inf where the window closes again."""
+        starts = self._ta.take(oids, axis=1)
+        if self._tb._m:
+            self._tb.close(starts, oids)
+        return starts
+
+    def _ea_column(self, oid: int) -> np.ndarray:
+        """:meth:`_ea_rows` of order ``oid`` alone (a row per UAV)."""
+        col = self._ta[:, oid]
+        return self._tb.close_column(col, oid) if self._tb._m else col
+
+    def _ea_row(self, i: int, oids: np.ndarray) -> np.ndarray:
+        """:meth:`_ea_rows` of UAV ``i`` alone."""
+        starts = self._ta[i][oids]
+        if i in self._tb:
+            np.putmask(starts, self._tb.row(i)[oids] != np.inf, np.inf)
+        return starts
+
     def _refresh_windows(self, i: int) -> float | np.ndarray:
         """Bid windows of UAV ``i`` (just landed or started) for every order it may see.
 
         That is every unfinished order (queued, or in flight and maybe re-queued later) and
         the next ``_CHUNK`` arrivals; :meth:`_on_arrival` extends the range as orders come.
-        Returns the queued orders' ``_ea``, in queue order. A threshold's window does not
+        Returns the queued orders' "ea" starts, in queue order. A threshold's window does not
         depend on the task: then it is stored for every order and its start returned (the
         UAV is uniform).
         """
@@ -673,13 +711,13 @@ class Simulation:
             return
         if not self._K:  # the orders i was the earliest for, from the other waiting UAVs
             qa = self._qa[:n]
-            redo = self._ea[i][qids] == qa
+            redo = self._ea_row(i, qids) == qa
             redo &= qa < np.inf
             redo = redo.nonzero()[0]
             if not redo.size:
                 return
             if self._n_general:
-                starts = self._ea.take(qids[redo], axis=1)
+                starts = self._ea_rows(qids[redo])
                 np.maximum(starts, self._wfloor[:, None], out=starts)
                 qa[redo] = np.minimum.reduce(starts, axis=0)  # (starts.min(axis=0))
             else:
@@ -689,7 +727,7 @@ class Simulation:
         kc = self._kc[qids]
         made = kc >= 0
         # the orders whose list is not made yet and whose earliest UAV was i: make it
-        redo = self._ea[i][qids] == qa
+        redo = self._ea_row(i, qids) == qa
         redo &= qa < np.inf
         redo &= ~made
         redo = redo.nonzero()[0]
@@ -726,10 +764,10 @@ class Simulation:
         return np.maximum.reduce([self._eb.row(i)[oids] for i in self._closers], axis=0)
 
     def _relist(self, oids: np.ndarray) -> np.ndarray:
-        """Compute the lists of orders ``oids`` from the waiting UAVs' windows (``_ea``);
+        """Compute the lists of orders ``oids`` from the waiting UAVs' windows (:meth:`_ea_rows`);
         their earliest starts."""
         K = self._K
-        starts = self._ea.take(oids, axis=1)  # (UAVs, orders)
+        starts = self._ea_rows(oids)  # (UAVs, orders)
         np.maximum(starts, self._wfloor[:, None], out=starts)
         n = starts.shape[0]
         cols = np.arange(oids.size)
@@ -767,7 +805,7 @@ class Simulation:
         last = self._kv[kc - 1, qids]  # (kc = 0: row K-1, inf)
         go = ea < last
         go |= self._kall[qids] & (ea < np.inf)
-        go &= kc >= 0  # (a list not made yet is made from _ea, with i's starts, if needed)
+        go &= kc >= 0  # (a list not made yet is made from the starts, with i's starts, if needed)
         pos = np.flatnonzero(go)
         if not pos.size:
             return
@@ -815,7 +853,7 @@ class Simulation:
             self._qb[q] = -np.inf
         # (np.minimum.reduce is .min() without its Python wrapper: this runs per order)
         self._qa[q] = (
-            np.minimum.reduce(np.maximum(self._ea[:, oid], self._wfloor))
+            np.minimum.reduce(np.maximum(self._ea_column(oid), self._wfloor))
             if self._n_general
             else np.inf
         )
@@ -1389,7 +1427,6 @@ class Simulation:
         self._scaled.clear()
         self._ta = wider(self._ta, math.inf)  # (UAVs, orders): columns grow, rows stay
         self._tb.widen(new)
-        self._ea = wider(self._ea, math.inf)
         self._eb.widen(new)
         self._offsets = np.arange(new + 1) * self._period
         self._kv = wider(self._kv, math.inf)
@@ -1528,7 +1565,6 @@ class Simulation:
         )
         self._ta[:, k] = ta
         self._tb.set_column(k, tb)
-        self._ea[:, k] = np.where(tb == np.inf, ta, np.inf)
         closes = np.isfinite(tb) & self._wmask
         now = closes & (ta == -np.inf)
         self._eb.set_column(k, np.where(now, tb, -np.inf))
