@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from contextlib import AsyncExitStack
 
@@ -189,6 +190,23 @@ def test_a_stalled_event_loop_moves_a_paced_clock_by_at_most_its_jump() -> None:
     later = clock.now()
     time.sleep(0.01)
     assert clock.now() - later >= 10.0  # no longer pacing: the wall clock at 1000x
+
+
+def test_a_paced_run_that_fell_behind_says_by_how_much_and_what_helps(caplog) -> None:
+    async def main() -> PacedClock:
+        clock = PacedClock(1000.0, max_jump_s=2.0)
+        clock.remedy = "try the other core"
+        async with clock.pacing():
+            await asyncio.sleep(0.01)
+            time.sleep(0.2)  # the loop is blocked: most of the run is held back
+        return clock
+
+    with caplog.at_level(logging.WARNING, logger="fleet_controller.runtime"):
+        clock = asyncio.run(main())
+    (warning,) = [r.getMessage() for r in caplog.records if "fell behind" in r.getMessage()]
+    assert "not the 1000x asked for" in warning and warning.endswith("; try the other core")
+    assert clock.held_s > 0.1
+    assert PacedClock(10.0).remedy == "a lower --speedup keeps up"
 
 
 def test_paced_clocks_sharing_what_they_hold_back_hold_back_together() -> None:

@@ -153,9 +153,15 @@ def test_a_toml_file_lists_fc_positions(tmp_path) -> None:
 
 @pytest.mark.network
 @pytest.mark.asyncio
-async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path) -> None:
+async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(
+    tmp_path, monkeypatch
+) -> None:
     """Two FCs in the loop: each its own emulated fleet homed at its position, its own
-    routed orders, all on one clock; the record merges them."""
+    routed orders, all on one clock; the record merges them. A process that falls behind
+    is told of the cores it leaves idle."""
+    import os
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
     from energy.geo import offset_latlon
     from fleet_controller.runtime.clock import ClockView
     from fleet_controller.runtime.fleet import LiveConfig
@@ -173,6 +179,7 @@ async def test_fleet_run_with_two_fcs_flies_each_fleet_from_its_own_fc(tmp_path)
     )
     async with open_region(cfg) as region:
         assert len(region.runs) == 2
+        assert "or --processes 2 (the FCs on 2 cores)" in region.clock.remedy
         for run, (east, north) in zip(region.runs, sim.fcs, strict=True):
             lat, lon = offset_latlon(home[0], home[1], north_m=north, east_m=east)
             for s in run.agents:

@@ -242,6 +242,8 @@ class PacedClock(ScaledClock):
         self._cap_wall_s = 2.0 * self.beat_wall_s
         self._shared = shared_held
         self._held = 0.0  # without shared_held
+        #: What the warning of a run that fell behind suggests (see :meth:`pacing`).
+        self.remedy = "a lower --speedup keeps up"
         #: How many of this process's beats found it behind.
         self.late_beats = 0
         self._beat_w = self.origin  # wall time of the last beat
@@ -320,11 +322,12 @@ class PacedClock(ScaledClock):
             if wall > 0 and held > 0.05 * wall:
                 log.warning(
                     "the process fell behind: sim time ran at %.0fx, not the %gx asked for "
-                    "(held back %.1f s of %.1f s); a lower --speedup keeps up",
+                    "(held back %.1f s of %.1f s); %s",
                     self.speedup * (wall - held) / wall,
                     self.speedup,
                     held,
                     wall,
+                    self.remedy,
                 )
 
 

@@ -31,6 +31,7 @@ import dataclasses
 import logging
 import math
 import multiprocessing
+import os
 import queue
 import signal
 import time
@@ -240,6 +241,11 @@ async def open_region(
     orders = region_orders(config.sim)
     # all here: one paced clock that holds sim time back while the process is behind
     paced = config.paced_clock() if clock is None else None
+    cores = min(os.cpu_count() or 1, config.sim.n_fcs)
+    if paced is not None and cores > 1:  # the other cores are idle: say how to use them
+        paced.remedy = (
+            f"a lower --speedup, or --processes {cores} (the FCs on {cores} cores), keeps up"
+        )
     region = RegionRun(config, orders, clock=clock or paced)
     cells = cell_live_configs(config)
     wanted = list(range(len(cells)) if fcs is None else fcs)
