@@ -85,6 +85,7 @@ from fleet_controller.transports.vehicle_base import (
     VehicleTime,
     command_rejected,
 )
+from mav_sim.udp import open_udp
 
 __all__ = [
     "PROFILES",
@@ -656,24 +657,20 @@ class MavlinkLink:
         return 0 if self._tlog is None else self._tlog.frames
 
     async def _open(self) -> None:
-        loop = asyncio.get_running_loop()
         try:
+            # (mav_sim.udp: every datagram waiting is read at each wake-up, not one per loop
+            # iteration, so a busy loop never lets a vehicle's stream queue up in the kernel)
             if self._scheme == "udpin" and self._sock is not None:
                 sock, self._sock = self._sock, None
-                transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), sock=sock
-                )
-                self._transport = transport
+                self._transport = await open_udp(_Datagrams(self), sock=sock)
             elif self._scheme == "udpin":
-                transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), local_addr=(self._host, self._port)
+                self._transport = await open_udp(
+                    _Datagrams(self), local_addr=(self._host, self._port)
                 )
-                self._transport = transport
             elif self._scheme == "udpout":
-                transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), remote_addr=(self._host, self._port)
+                self._transport = await open_udp(
+                    _Datagrams(self), remote_addr=(self._host, self._port)
                 )
-                self._transport = transport
             else:
                 await self._connect_tcp()
         except OSError as exc:
