@@ -31,7 +31,6 @@ from mav_sim._mission import MAX_ITEMS, MissionItem, MissionUpload
 from mav_sim._profiles import PROFILES
 from mav_sim._tcp import FanOut, TcpSerial
 from mav_sim._vehicle import INJECTIONS, EmulatedVehicle, VehicleState
-from mav_sim.udp import open_udp
 
 __all__ = ["EmulatedFleet", "Endpoint", "SimClock"]
 
@@ -285,7 +284,7 @@ class EmulatedFleet:
                     tlog=self._tlog,
                     wall_time_s=loop.time,
                 )
-                await open_udp(link, local_addr=(c.host, 0))
+                await loop.create_datagram_endpoint(lambda link=link: link, local_addr=(c.host, 0))
                 self.links.append(link)
             for i in range(c.n_vehicles):
                 self._link_of.append([self.links[0 if c.shared_port else i]])

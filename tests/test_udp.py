@@ -1,4 +1,4 @@
-"""mav_sim.udp: the UDP endpoint of the emulator and of the controller's MAVLink link."""
+"""transports.udp: the UDP endpoint of the controller's MAVLink link."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from mav_sim.udp import DRAIN_MAX, PROBE_EVERY, open_udp
+from fleet_controller.transports.udp import DRAIN_MAX, PROBE_EVERY, open_udp
 
 
 class _Collect(asyncio.DatagramProtocol):

@@ -79,13 +79,13 @@ from fleet_controller.transports.mission_plan import (
     leg_seq,
     plan_mission,
 )
+from fleet_controller.transports.udp import open_udp
 from fleet_controller.transports.vehicle_base import (
     BackgroundTasks,
     TelemetryState,
     VehicleTime,
     command_rejected,
 )
-from mav_sim.udp import open_udp
 
 __all__ = [
     "PROFILES",
@@ -658,7 +658,7 @@ class MavlinkLink:
 
     async def _open(self) -> None:
         try:
-            # (mav_sim.udp: every datagram waiting is read at each wake-up, not one per loop
+            # (transports.udp: every datagram waiting is read at each wake-up, not one per loop
             # iteration, so a busy loop never lets a vehicle's stream queue up in the kernel)
             if self._scheme == "udpin" and self._sock is not None:
                 sock, self._sock = self._sock, None

@@ -11,8 +11,8 @@ is full the kernel drops datagrams. An autopilot or a GCS reads its socket dry i
 more every :data:`PROBE_EVERY` wake-ups, and from the first wake-up that finds more than
 one reads up to :data:`DRAIN_MAX` per wake-up until one finds a single datagram again.
 
-It is the datagram endpoint of both the emulator (:mod:`mav_sim`) and the controller's
-MAVLink link, on the loops that have ``add_reader`` (the selector loops and uvloop).
+It is the datagram endpoint of the controller's MAVLink link (udpin and udpout), on the
+loops that have ``add_reader`` (the selector loops and uvloop).
 """
 
 from __future__ import annotations
