@@ -7,7 +7,8 @@ import socket
 
 import pytest
 
-from fleet_controller.transports.udp import DRAIN_MAX, PROBE_EVERY, open_udp
+from fleet_controller.transports import udp
+from fleet_controller.transports.udp import DRAIN_MAX, open_udp
 
 
 class _Collect(asyncio.DatagramProtocol):
@@ -29,10 +30,11 @@ class _Collect(asyncio.DatagramProtocol):
 
 @pytest.mark.network
 @pytest.mark.asyncio
-async def test_a_backlog_is_read_in_a_few_wake_ups_not_one_datagram_each() -> None:
+async def test_a_backlog_is_read_in_a_few_wake_ups_not_one_datagram_each(monkeypatch) -> None:
     """A loop that was busy while 200 datagrams came reads them all within a few wake-ups
     (asyncio's own endpoint reads one per loop iteration: a busy loop falls behind a
     fleet's streams, and the kernel drops what its buffer cannot hold)."""
+    monkeypatch.setattr(udp, "LAG_S", 1e9)  # (only a first wake-up is late: no timing here)
     proto = _Collect()
     t = await open_udp(proto, local_addr=("127.0.0.1", 0))
     port = t.get_extra_info("sockname")[1]
@@ -43,11 +45,27 @@ async def test_a_backlog_is_read_in_a_few_wake_ups_not_one_datagram_each() -> No
         async with asyncio.timeout(10):
             while not proto.got:
                 await asyncio.sleep(0)
-        wakes = PROBE_EVERY + -(-200 // DRAIN_MAX)  # (one per wake-up would read 12)
+        wakes = -(-200 // DRAIN_MAX)  # (one per wake-up would read 4)
         for _ in range(wakes):
             await asyncio.sleep(0)
-    assert wakes < 20
+    assert wakes < 10
     assert [d for d, _ in proto.got] == [b"%d" % k for k in range(200)]
+    # a loop that keeps up is served one datagram per wake-up, as asyncio's endpoint does
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as out:
+        out.sendto(b"x", ("127.0.0.1", port))  # a wake-up with one waiting: caught up
+        async with asyncio.timeout(10):
+            while proto.got[-1][0] != b"x":
+                await asyncio.sleep(0)
+        proto.got.clear()
+        out.sendto(b"a", ("127.0.0.1", port))
+        out.sendto(b"b", ("127.0.0.1", port))
+        async with asyncio.timeout(10):
+            while not proto.got:
+                await asyncio.sleep(0)
+    assert [d for d, _ in proto.got] == [b"a"]  # (b waits for the next iteration)
+    async with asyncio.timeout(10):
+        while len(proto.got) < 2:
+            await asyncio.sleep(0)
     t.close()
     assert t.is_closing()
     await proto.lost.wait()

@@ -6,10 +6,13 @@ vehicle streaming 16 messages a second outruns that as soon as an iteration take
 than about 60 ms (a loaded process with hundreds of vehicles): its queue in the kernel
 grows, every message (a COMMAND_ACK too) arrives seconds late, and once the receive buffer
 is full the kernel drops datagrams. An autopilot or a GCS reads its socket dry instead;
-:func:`open_udp` does the same once it finds a backlog: it reads one datagram per wake-up
-(as asyncio does: the common case, one waiting, costs no extra system call), tries for
-more every :data:`PROBE_EVERY` wake-ups, and from the first wake-up that finds more than
-one reads up to :data:`DRAIN_MAX` per wake-up until one finds a single datagram again.
+:func:`open_udp` does the same when the socket has a backlog. It reads one datagram per
+wake-up, as asyncio does, so a loop that keeps up is served as before: the two or three
+datagrams a vehicle sends at once wait for the next iteration, behind the timers (the
+clock's pacer among them). But every :data:`PROBE_EVERY` wake-ups, and after more than
+:data:`LAG_S` without one, it reads up to :data:`DRAIN_MAX`; when that finds a backlog
+(:data:`BACKLOG` or more), it goes on reading that much at each wake-up until the backlog
+is gone.
 
 It is the datagram endpoint of the controller's MAVLink link (udpin and udpout), on the
 loops that have ``add_reader`` (the selector loops and uvloop).
@@ -21,13 +24,17 @@ import asyncio
 import socket
 from typing import Any
 
-__all__ = ["DRAIN_MAX", "PROBE_EVERY", "UdpTransport", "open_udp"]
+__all__ = ["BACKLOG", "DRAIN_MAX", "LAG_S", "PROBE_EVERY", "UdpTransport", "open_udp"]
 
 #: The most datagrams one wake-up reads from one socket (so one busy socket cannot
 #: starve the loop).
 DRAIN_MAX = 64
-#: Every how many wake-ups a socket with no backlog is tried for a second datagram.
+#: Wall seconds between two wake-ups of a socket after which a backlog is read.
+LAG_S = 0.1
+#: Every how many wake-ups a socket is tried for a backlog.
 PROBE_EVERY = 8
+#: How many datagrams in one wake-up make a backlog (fewer: a vehicle's burst).
+BACKLOG = 4
 _MAX_DATAGRAM = 65535
 
 
@@ -56,14 +63,18 @@ class UdpTransport(asyncio.DatagramTransport):
         if connected:
             self._extra["peername"] = sock.getpeername()
         self.dropped_sends = 0
+        self._last_wake = -float("inf")
         self._wakes = 0
         self._draining = False  # the last wake-up found a backlog
         loop.add_reader(sock.fileno(), self._read_ready)
 
     def _read_ready(self) -> None:
         sock, protocol = self._sock, self._protocol
-        limit = DRAIN_MAX if self._draining or self._wakes % PROBE_EVERY == 0 else 1
+        now = self._loop.time()
+        late, self._last_wake = now - self._last_wake > LAG_S, now
+        probe = self._wakes % PROBE_EVERY == 0
         self._wakes += 1
+        limit = DRAIN_MAX if self._draining or late or probe else 1
         n = 0
         while n < limit and not self._closing:
             try:
@@ -75,7 +86,7 @@ class UdpTransport(asyncio.DatagramTransport):
             else:
                 protocol.datagram_received(data, addr)
             n += 1
-        self._draining = n > 1
+        self._draining = n >= BACKLOG
 
     def sendto(self, data: Any, addr: Any = None) -> None:
         if self._closing:
