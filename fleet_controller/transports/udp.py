@@ -1,4 +1,4 @@
-"""A UDP endpoint for asyncio that reads every datagram waiting at each wake-up.
+"""A UDP endpoint for asyncio that reads a socket's backlog, not one datagram per iteration.
 
 :meth:`asyncio.loop.create_datagram_endpoint` reads one datagram each time the event loop
 finds the socket readable, so a socket can be read at most once per loop iteration. A
@@ -42,8 +42,8 @@ class UdpTransport(asyncio.DatagramTransport):
     """The transport :func:`open_udp` hands its protocol: ``sendto``, ``close``,
     ``is_closing``, ``abort`` and ``get_extra_info("sockname"/"peername"/"socket")``.
 
-    A send that the socket cannot take at once (its buffer full) is dropped, as UDP may:
-    nothing is queued behind a congested socket.
+    A send that the socket cannot take at once (its buffer full) is dropped, as UDP may,
+    and reported to ``error_received``: nothing is queued behind a congested socket.
     """
 
     def __init__(
@@ -62,7 +62,6 @@ class UdpTransport(asyncio.DatagramTransport):
         self._extra: dict[str, Any] = {"socket": sock, "sockname": sock.getsockname()}
         if connected:
             self._extra["peername"] = sock.getpeername()
-        self.dropped_sends = 0
         self._last_wake = -float("inf")
         self._wakes = 0
         self._draining = False  # the last wake-up found a backlog
@@ -96,9 +95,7 @@ class UdpTransport(asyncio.DatagramTransport):
                 self._sock.send(data)
             else:
                 self._sock.sendto(data, addr)
-        except (BlockingIOError, InterruptedError):
-            self.dropped_sends += 1
-        except OSError as exc:
+        except OSError as exc:  # (BlockingIOError too: the datagram is dropped)
             self._protocol.error_received(exc)
 
     def get_extra_info(self, name: str, default: Any = None) -> Any:
@@ -129,8 +126,8 @@ async def open_udp(
     remote_addr: tuple[str, int] | None = None,
     sock: socket.socket | None = None,
 ) -> UdpTransport:
-    """Bind (``local_addr``, or a bound ``sock`` taken over), or connect (``remote_addr``),
-    a UDP socket and serve ``protocol`` from it; its transport.
+    """Bind (``local_addr``, or a bound ``sock`` taken over) and/or connect
+    (``remote_addr``) a UDP socket and serve ``protocol`` from it; its transport.
 
     Raises:
         OSError: the address cannot be bound or resolved.
@@ -140,14 +137,14 @@ async def open_udp(
         host = (local_addr or remote_addr or ("0.0.0.0", 0))[0]
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_DGRAM)
-        try:
-            if local_addr is not None:
-                sock.bind(local_addr)
-            if remote_addr is not None:
-                sock.connect(remote_addr)
-        except OSError:
-            sock.close()
-            raise
+    try:
+        if local_addr is not None:
+            sock.bind(local_addr)
+        if remote_addr is not None:
+            sock.connect(remote_addr)
+    except OSError:
+        sock.close()
+        raise
     sock.setblocking(False)
     transport = UdpTransport(loop, sock, protocol, connected=remote_addr is not None)
     protocol.connection_made(transport)

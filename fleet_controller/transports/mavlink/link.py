@@ -658,7 +658,7 @@ class MavlinkLink:
 
     async def _open(self) -> None:
         try:
-            # (transports.udp: every datagram waiting is read at each wake-up, not one per loop
+            # (transports.udp: a backlog is read at once, not one datagram per loop
             # iteration, so a busy loop never lets a vehicle's stream queue up in the kernel)
             if self._scheme == "udpin" and self._sock is not None:
                 sock, self._sock = self._sock, None
