@@ -13,6 +13,7 @@ import contextlib
 import math
 import os
 import signal
+import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -131,6 +132,23 @@ async def _on_arducopter(tmp_path: Path, i: int, script: Any) -> Any:
         return await script(f"tcp:127.0.0.1:{5760 + 10 * i}", 10.0)
 
 
+async def _on_arducopter_udp(tmp_path: Path, i: int, script: Any) -> Any:
+    """``script(url, speedup)`` against an ArduCopter instance ``i`` that sends its MAVLink
+    to a UDP port the link listens on (``--serial0 udpclient:``; the link's ``udpin``, as
+    PX4 SITL and MAVProxy's outputs are flown)."""
+    binary = os.environ.get("ARDUCOPTER")
+    if not binary:
+        pytest.skip("ARDUCOPTER is not set")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a free port, not 14550
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    parm = Path(binary).parents[3] / "Tools/autotest/default_params/copter.parm"
+    cmd = [binary, "--model", "quad", "--speedup", "10", "--defaults", str(parm), "-I", str(i),
+           "--sysid", str(i + 1), "-w", "--serial0", f"udpclient:127.0.0.1:{port}"]  # fmt: skip
+    with _started(cmd, tmp_path, dict(os.environ)):
+        return await script(f"udpin:127.0.0.1:{port}", 10.0)
+
+
 @pytest.mark.asyncio
 async def test_px4_sih_flies_a_delivery_mission_and_lands_by_itself(tmp_path: Path) -> None:
     check_mission("px4", await _on_px4(tmp_path, free_instances("px4", 1), fly_mission))
@@ -156,3 +174,9 @@ async def test_arducopter_takes_a_new_mission_in_flight(tmp_path: Path) -> None:
 @pytest.mark.asyncio
 async def test_arducopter_flies_every_leg_of_a_delivery(tmp_path: Path) -> None:
     check_delivery(await _on_arducopter(tmp_path, free_instances("ardupilot", 1), fly_delivery))
+
+
+@pytest.mark.asyncio
+async def test_arducopter_flies_every_leg_of_a_delivery_over_udp(tmp_path: Path) -> None:
+    """The link's UDP endpoint (transports.udp) against a real autopilot."""
+    check_delivery(await _on_arducopter_udp(tmp_path, free_instances("ardupilot", 1), fly_delivery))
